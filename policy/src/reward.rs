@@ -1,0 +1,82 @@
+//! Per-level rewards: the intrinsic reward for following goals, and the
+//! per-level returns that each level's optimiser is told.
+//!
+//! Level `l` below the top earns, per step, `scale * r_int_l + r_ext`; the
+//! top level earns `r_ext` alone (flat models have only that level).
+
+use serde::{Deserialize, Serialize};
+
+/// How the intrinsic reward compares goals with what happened.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum IntrinsicKind {
+    /// Clustering: workers `onehot(argmax g) · s' - 0.5`, sub-managers
+    /// `cos(onehot(argmax g), mean of children's s') - 0.5`.
+    LabelMatch,
+    /// MuJoCo: workers `1 + cos(g, s' - s)`, sub-managers `1 + cos(g, h0')`.
+    Cosine,
+}
+
+/// The reward scheme of a run (the `[reward]` table of a run config).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RewardConfig {
+    /// Add the intrinsic reward to the levels below the top (false: the
+    /// "no intrinsic reward" ablation, every level on the extrinsic return).
+    #[serde(default = "yes")]
+    pub intrinsic: bool,
+    /// Which intrinsic reward.
+    pub kind: IntrinsicKind,
+    /// Factor on the intrinsic reward (1/T in clustering, 1 in MuJoCo).
+    #[serde(default = "unit")]
+    pub scale: f32,
+    /// No intrinsic reward on the terminal step (MuJoCo).
+    #[serde(default)]
+    pub zero_on_terminal: bool,
+}
+
+fn yes() -> bool {
+    true
+}
+fn unit() -> f32 {
+    1.0
+}
+
+/// Per-level returns of one episode in progress.
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct LevelReturns {
+    /// Return of each level (index 0 = workers, last = top).
+    pub returns: Vec<f64>,
+    /// Steps taken.
+    pub steps: u64,
+}
+
+impl LevelReturns {
+    /// Zeroed returns for `levels` levels.
+    pub fn new(levels: usize) -> Self {
+        LevelReturns {
+            returns: vec![0.0; levels],
+            steps: 0,
+        }
+    }
+
+    /// Adds one step: extrinsic reward and the intrinsic reward of each level below the top.
+    pub fn add_step(&mut self, config: &RewardConfig, r_ext: f32, r_int: &[f32], terminated: bool) {
+        let top = self.returns.len() - 1;
+        let use_int = config.intrinsic && !(terminated && config.zero_on_terminal);
+        for (l, ret) in self.returns.iter_mut().enumerate() {
+            let mut r = r_ext as f64;
+            if l < top && use_int {
+                r += (config.scale * r_int[l]) as f64;
+            }
+            *ret += r;
+        }
+        self.steps += 1;
+    }
+
+    /// Zeroes the returns.
+    pub fn clear(&mut self) {
+        self.returns.fill(0.0);
+        self.steps = 0;
+    }
+}
