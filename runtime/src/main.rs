@@ -1,1 +1,219 @@
-fn main() {}
+//! The `fgrl` command.
+
+use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
+use std::sync::Arc;
+
+use anyhow::{Context, Result};
+use clap::{Parser, Subcommand};
+use indicatif::{ProgressBar, ProgressStyle};
+
+use fgrl_runtime::bench::{run_suite, ClusteringBench};
+use fgrl_runtime::config::RunConfig;
+use fgrl_runtime::metrics::GenerationRecord;
+use fgrl_runtime::train::{eval_run, Experiment};
+
+#[derive(Parser)]
+#[command(name = "fgrl", version, about = "Feudal Graph Reinforcement Learning: train pyramids of policies with per-level CMA-ES")]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// Start a training run from a config file.
+    Train {
+        /// Run config (TOML).
+        config: PathBuf,
+        /// Override a config value, e.g. `--set env.beta=4` (repeatable).
+        #[arg(long = "set", value_name = "KEY=VALUE")]
+        set: Vec<String>,
+        /// Master seed (same as `--set run.seed=N`).
+        #[arg(long)]
+        seed: Option<u64>,
+        /// Run folder (default: runs/<name>-s<seed>-<time>).
+        #[arg(long)]
+        out: Option<PathBuf>,
+        /// No progress bar; print one line per generation.
+        #[arg(long)]
+        quiet: bool,
+    },
+    /// Continue a run from its latest checkpoint.
+    Resume {
+        /// Run folder.
+        run_dir: PathBuf,
+        /// New generation target (default: the config's).
+        #[arg(long)]
+        generations: Option<u64>,
+        /// No progress bar.
+        #[arg(long)]
+        quiet: bool,
+    },
+    /// Re-evaluate the best parameters of a run.
+    Eval {
+        /// Run folder.
+        run_dir: PathBuf,
+        /// Evaluation episodes.
+        #[arg(long, default_value_t = 64)]
+        episodes: usize,
+        /// Seed of the evaluation episodes.
+        #[arg(long, default_value_t = 12345)]
+        seed: u64,
+    },
+    /// Run a benchmark suite (clustering, cmaes) and write JSON lines.
+    Bench {
+        /// Suite name.
+        suite: String,
+        /// Run config the suite measures.
+        #[arg(long, default_value = "configs/clustering/fgnn.toml")]
+        config: PathBuf,
+        /// Generations timed for the per-stage split.
+        #[arg(long, default_value_t = 10)]
+        generations: u64,
+        /// Seconds per throughput measurement.
+        #[arg(long, default_value_t = 3.0)]
+        seconds: f64,
+        /// Largest n for full-covariance CMA-ES timings.
+        #[arg(long, default_value_t = 5519)]
+        full_max_dim: usize,
+        /// Output file (default: runs/bench/<suite>.jsonl).
+        #[arg(long)]
+        out: Option<PathBuf>,
+    },
+}
+
+fn main() {
+    if let Err(e) = real_main() {
+        eprintln!("fgrl: error: {e:#}");
+        std::process::exit(1);
+    }
+}
+
+/// First Ctrl-C: finish the current generation, checkpoint, stop. Second: stop now
+/// (the previous checkpoint is intact; resume repeats the unfinished generation).
+fn install_ctrl_c() -> Result<Arc<AtomicBool>> {
+    let stop = Arc::new(AtomicBool::new(false));
+    let presses = Arc::new(AtomicUsize::new(0));
+    let s = stop.clone();
+    ctrlc::set_handler(move || {
+        if presses.fetch_add(1, Ordering::SeqCst) == 0 {
+            eprintln!("\nfgrl: stopping after this generation (Ctrl-C again to stop at once)");
+            s.store(true, Ordering::SeqCst);
+        } else {
+            eprintln!("\nfgrl: stopped; resume repeats the unfinished generation");
+            std::process::exit(130);
+        }
+    })
+    .context("installing the Ctrl-C handler")?;
+    Ok(stop)
+}
+
+fn real_main() -> Result<()> {
+    let cli = Cli::parse();
+    match cli.command {
+        Command::Train { config, mut set, seed, out, quiet } => {
+            if let Some(s) = seed {
+                set.push(format!("run.seed={s}"));
+            }
+            let cfg = RunConfig::load(&config, &set)?;
+            let dir = out.unwrap_or_else(|| default_run_dir(&cfg));
+            let stop = install_ctrl_c()?;
+            let mut exp = Experiment::create(cfg, &dir)?;
+            eprintln!(
+                "fgrl: run folder {} ({} levels, parameters per level {:?})",
+                dir.display(),
+                exp.policy().num_levels(),
+                exp.policy().param_counts()
+            );
+            drive(&mut exp, &stop, quiet)
+        }
+        Command::Resume { run_dir, generations, quiet } => {
+            let stop = install_ctrl_c()?;
+            let mut exp = Experiment::resume(&run_dir, generations)?;
+            eprintln!(
+                "fgrl: resuming {} at generation {}/{}",
+                run_dir.display(),
+                exp.generation(),
+                exp.config().run.generations
+            );
+            drive(&mut exp, &stop, quiet)
+        }
+        Command::Eval { run_dir, episodes, seed } => {
+            let (best, s) = eval_run(&run_dir, episodes, seed)?;
+            println!("run: {}", run_dir.display());
+            println!("best parameters: generation {}", best.generation);
+            println!("episodes: {}", s.episodes);
+            let r: Vec<String> = s.returns.iter().map(|v| format!("{v:.4}")).collect();
+            println!("return per level: [{}] (top level: {:.4})", r.join(", "), s.returns.last().unwrap_or(&f64::NAN));
+            if s.success.is_finite() {
+                println!("success rate: {:.1}%", 100.0 * s.success);
+            }
+            if s.nmi_median.is_finite() {
+                println!("NMI: median {:.4}, mean {:.4}", s.nmi_median, s.nmi_mean);
+            }
+            Ok(())
+        }
+        Command::Bench { suite, config, generations, seconds, full_max_dim, out } => {
+            let out = out.unwrap_or_else(|| PathBuf::from(format!("runs/bench/{suite}.jsonl")));
+            run_suite(
+                &suite,
+                &ClusteringBench { config: &config, generations, seconds, full_max_dim, out: &out },
+            )
+        }
+    }
+}
+
+fn default_run_dir(cfg: &RunConfig) -> PathBuf {
+    let secs = std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map_or(0, |d| d.as_secs());
+    Path::new("runs").join(format!("{}-s{}-{}", cfg.run.name, cfg.run.seed, secs))
+}
+
+fn describe(r: &GenerationRecord) -> String {
+    let mut s = format!("eval return {:.3}", r.eval_return.last().copied().unwrap_or(f64::NAN));
+    if r.eval_success.is_finite() {
+        s += &format!(" | success {:.0}% (last 20: {:.0}%)", 100.0 * r.eval_success, 100.0 * r.success_running20);
+    }
+    if r.eval_nmi_median.is_finite() {
+        s += &format!(" | NMI {:.2}", r.eval_nmi_median);
+    }
+    s += &format!(" | {:.2}s/gen", r.wall_seconds);
+    s
+}
+
+fn drive(exp: &mut Experiment, stop: &AtomicBool, quiet: bool) -> Result<()> {
+    let target = exp.config().run.generations;
+    let bar = if quiet {
+        ProgressBar::hidden()
+    } else {
+        let b = ProgressBar::new(target);
+        b.set_style(
+            ProgressStyle::with_template(
+                "{spinner} gen {pos}/{len} [{bar:30}] {elapsed_precise} ETA {eta} {msg}",
+            )
+            .expect("valid template")
+            .progress_chars("=> "),
+        );
+        b
+    };
+    bar.set_position(exp.generation());
+    let print_lines = quiet || bar.is_hidden();
+    let finished = exp.run(stop, |r| {
+        bar.set_position(r.generation + 1);
+        bar.set_message(describe(r));
+        if print_lines {
+            eprintln!("gen {}/{}: {}", r.generation + 1, target, describe(r));
+        }
+    })?;
+    bar.finish();
+    let dir = exp.run_dir().display().to_string();
+    if finished {
+        eprintln!("fgrl: done; run folder {dir} (evaluate with `fgrl eval {dir}`)");
+        Ok(())
+    } else {
+        eprintln!("fgrl: interrupted at generation {}; continue with `fgrl resume {dir}`", exp.generation());
+        std::process::exit(130);
+    }
+}

@@ -1,0 +1,300 @@
+//! Run configuration: one TOML file, `--set key=value` overrides, strict
+//! validation (an unknown key is an error that names the file and the key).
+
+use std::path::{Path, PathBuf};
+
+use serde::{Deserialize, Serialize};
+
+use fgrl_policy::{ModelConfig, RewardConfig};
+use fgrl_sim::clustering::ClusteringConfig;
+use fgrl_trainer::OptimizerConfig;
+
+/// Errors of configuration loading.
+#[derive(Debug, thiserror::Error)]
+pub enum ConfigError {
+    /// The file could not be read.
+    #[error("cannot read config {path}: {source}")]
+    Io {
+        path: String,
+        #[source]
+        source: std::io::Error,
+    },
+    /// The file or an override is not valid.
+    #[error("config {path}: {message}")]
+    Invalid { path: String, message: String },
+}
+
+/// The `[run]` table: the training schedule.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RunSection {
+    /// Run name (prefix of the run folder).
+    pub name: String,
+    /// Master seed: optimisers use `seed + level`, episodes derive theirs from it.
+    #[serde(default = "default_seed")]
+    pub seed: u64,
+    /// Generations to train.
+    pub generations: u64,
+    /// Training episodes per candidate (their returns are averaged).
+    #[serde(default = "one")]
+    pub episodes_per_candidate: usize,
+    /// Evaluation episodes of the means after every generation (0 = none).
+    #[serde(default = "default_eval")]
+    pub eval_episodes: usize,
+    /// All candidates of a generation see the same episode seeds (common random numbers).
+    #[serde(default)]
+    pub common_seeds: bool,
+    /// Worker threads for episodes (0 = all cores).
+    #[serde(default)]
+    pub threads: usize,
+    /// Write a checkpoint every this many generations (and at the end / on Ctrl-C).
+    #[serde(default = "one_u64")]
+    pub checkpoint_every: u64,
+}
+
+fn default_seed() -> u64 {
+    1
+}
+fn one() -> usize {
+    1
+}
+fn one_u64() -> u64 {
+    1
+}
+fn default_eval() -> usize {
+    64
+}
+
+/// The `[env]` table: which environment, with its own fields.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(tag = "kind", rename_all = "kebab-case", deny_unknown_fields)]
+pub enum EnvConfig {
+    /// The synthetic graph clustering task.
+    Clustering(ClusteringConfig),
+}
+
+/// The `[hierarchy]` table.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(tag = "kind", rename_all = "kebab-case", deny_unknown_fields)]
+pub enum HierarchyConfig {
+    /// Flat models: no hierarchy.
+    None,
+    /// Clustering: one sub-manager per community, one manager.
+    Communities,
+    /// Every worker under one manager.
+    TwoLevel,
+    /// A hierarchy file (relative paths are relative to the config file).
+    File {
+        /// Path of the TOML hierarchy file.
+        path: PathBuf,
+    },
+}
+
+/// A whole run configuration.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RunConfig {
+    /// Schedule.
+    pub run: RunSection,
+    /// Environment.
+    pub env: EnvConfig,
+    /// Hierarchy (feudal models).
+    #[serde(default = "no_hierarchy")]
+    pub hierarchy: HierarchyConfig,
+    /// Model.
+    pub model: ModelConfig,
+    /// Reward scheme.
+    pub reward: RewardConfig,
+    /// Optimiser.
+    #[serde(default)]
+    pub optimizer: OptimizerConfig,
+}
+
+fn no_hierarchy() -> HierarchyConfig {
+    HierarchyConfig::None
+}
+
+impl RunConfig {
+    /// Loads a config file and applies `key=value` overrides (dotted keys, TOML values;
+    /// a value that is not valid TOML is taken as a string).
+    pub fn load(path: &Path, overrides: &[String]) -> Result<Self, ConfigError> {
+        let text = std::fs::read_to_string(path).map_err(|source| ConfigError::Io {
+            path: path.display().to_string(),
+            source,
+        })?;
+        Self::from_toml_str(&text, &path.display().to_string(), overrides, path.parent())
+    }
+
+    /// Parses config text; `origin` names it in errors; relative file paths are
+    /// resolved against `base_dir`.
+    pub fn from_toml_str(
+        text: &str,
+        origin: &str,
+        overrides: &[String],
+        base_dir: Option<&Path>,
+    ) -> Result<Self, ConfigError> {
+        let invalid = |message: String| ConfigError::Invalid {
+            path: origin.to_string(),
+            message,
+        };
+        let mut value: toml::Table = text.parse().map_err(|e: toml::de::Error| invalid(e.to_string()))?;
+        for o in overrides {
+            apply_override(&mut value, o).map_err(|m| invalid(format!("--set {o}: {m}")))?;
+        }
+        let mut config: RunConfig = toml::Value::Table(value)
+            .try_into()
+            .map_err(|e: toml::de::Error| invalid(e.to_string()))?;
+        if let Some(base) = base_dir {
+            config.resolve_paths(base);
+        }
+        config.validate().map_err(invalid)?;
+        Ok(config)
+    }
+
+    fn resolve_paths(&mut self, base: &Path) {
+        let fix = |p: &mut PathBuf| {
+            if p.is_relative() && !p.exists() && base.join(&*p).exists() {
+                *p = base.join(&*p);
+            }
+        };
+        if let HierarchyConfig::File { path } = &mut self.hierarchy {
+            fix(path);
+        }
+        match &mut self.env {
+            EnvConfig::Clustering(c) => {
+                if let Some(p) = &mut c.graph_file {
+                    fix(p);
+                }
+            }
+        }
+    }
+
+    /// Checks cross-field rules; the message names the field.
+    pub fn validate(&self) -> Result<(), String> {
+        if self.run.generations == 0 {
+            return Err("run.generations must be at least 1".into());
+        }
+        if self.run.episodes_per_candidate == 0 {
+            return Err("run.episodes_per_candidate must be at least 1".into());
+        }
+        if self.run.checkpoint_every == 0 {
+            return Err("run.checkpoint_every must be at least 1".into());
+        }
+        if self.optimizer.population < 2 {
+            return Err("optimizer.population must be at least 2".into());
+        }
+        if !(self.optimizer.sigma0 > 0.0 && self.optimizer.sigma0.is_finite()) {
+            return Err("optimizer.sigma0 must be a positive number".into());
+        }
+        let feudal = self.model.kind.is_feudal();
+        match (&self.hierarchy, feudal) {
+            (HierarchyConfig::None, true) => {
+                return Err(format!(
+                    "model.kind = {:?} needs a hierarchy: set hierarchy.kind",
+                    self.model.kind
+                ))
+            }
+            (h, false) if *h != HierarchyConfig::None => {
+                return Err(format!(
+                    "model.kind = {:?} is flat: set hierarchy.kind = \"none\"",
+                    self.model.kind
+                ))
+            }
+            _ => {}
+        }
+        Ok(())
+    }
+
+    /// The resolved config as TOML text (what a run folder keeps).
+    pub fn to_toml(&self) -> String {
+        toml::to_string_pretty(self).expect("a RunConfig always serialises")
+    }
+}
+
+/// Sets `a.b.c = value` in a TOML table, creating intermediate tables.
+fn apply_override(table: &mut toml::Table, assignment: &str) -> Result<(), String> {
+    let (key, raw) = assignment
+        .split_once('=')
+        .ok_or_else(|| "expected key=value".to_string())?;
+    let key = key.trim();
+    if key.is_empty() {
+        return Err("empty key".into());
+    }
+    let raw = raw.trim();
+    let value: toml::Value = match format!("v = {raw}").parse::<toml::Table>() {
+        Ok(mut t) => t.remove("v").expect("just parsed"),
+        Err(_) => toml::Value::String(raw.to_string()),
+    };
+    let parts: Vec<&str> = key.split('.').collect();
+    let mut cur = table;
+    for (i, p) in parts.iter().enumerate() {
+        if i + 1 == parts.len() {
+            cur.insert(p.to_string(), value);
+            return Ok(());
+        }
+        let entry = cur
+            .entry(p.to_string())
+            .or_insert_with(|| toml::Value::Table(toml::Table::new()));
+        cur = entry
+            .as_table_mut()
+            .ok_or_else(|| format!("`{}` is not a table", parts[..=i].join(".")))?;
+    }
+    unreachable!("the loop returns on the last part")
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    const BASE: &str = r#"
+        [run]
+        name = "t"
+        generations = 3
+        [env]
+        kind = "clustering"
+        beta = 2
+        n_beta = 10
+        seed = 0
+        [hierarchy]
+        kind = "communities"
+        [model]
+        kind = "fgnn"
+        [reward]
+        kind = "label-match"
+        scale = 0.02
+    "#;
+
+    #[test]
+    fn loads_with_defaults_and_overrides() {
+        let c = RunConfig::from_toml_str(BASE, "x.toml", &["env.beta=4".into(), "run.seed=7".into()], None)
+            .unwrap();
+        assert_eq!(c.optimizer.population, 64);
+        assert_eq!(c.run.seed, 7);
+        match &c.env {
+            EnvConfig::Clustering(e) => assert_eq!(e.beta, 4),
+        }
+        // Round trip through the resolved form.
+        let again = RunConfig::from_toml_str(&c.to_toml(), "resolved", &[], None).unwrap();
+        assert_eq!(again, c);
+    }
+
+    #[test]
+    fn unknown_keys_name_file_and_key() {
+        let msg = RunConfig::from_toml_str(BASE, "x.toml", &["env.betta=4".into()], None)
+            .unwrap_err()
+            .to_string();
+        assert!(msg.contains("x.toml") && msg.contains("betta"), "{msg}");
+        let msg = RunConfig::from_toml_str(BASE, "x.toml", &["model.hiden=4".into()], None)
+            .unwrap_err()
+            .to_string();
+        assert!(msg.contains("hiden"), "{msg}");
+        let msg = RunConfig::from_toml_str(BASE, "x.toml", &["model.kind=gnn".into()], None)
+            .unwrap_err()
+            .to_string();
+        assert!(msg.contains("flat"), "{msg}");
+        let msg = RunConfig::from_toml_str(BASE, "x.toml", &["oops".into()], None)
+            .unwrap_err()
+            .to_string();
+        assert!(msg.contains("key=value"), "{msg}");
+    }
+}

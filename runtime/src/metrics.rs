@@ -1,0 +1,162 @@
+//! `metrics.csv`: one row per generation, appended and flushed as it ends.
+//!
+//! Columns: `generation, env_steps, train_env_steps, wall_seconds,
+//! ask_seconds, episodes_seconds, tell_seconds, eval_seconds`, then per level
+//! `l`: `train_fitness_mean_l, train_fitness_max_l, eval_return_l, sigma_l`,
+//! then `eval_success, eval_nmi_median, success_running20, total_env_steps`.
+
+use std::fs::{File, OpenOptions};
+use std::io::{BufRead, BufReader, Write};
+use std::path::{Path, PathBuf};
+
+use serde::{Deserialize, Serialize};
+
+use crate::train::StageTimes;
+
+/// The figures of one generation.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct GenerationRecord {
+    /// Generation index (0-based).
+    pub generation: u64,
+    /// Environment steps of this generation (training and evaluation).
+    pub env_steps: u64,
+    /// Of those, training steps.
+    pub train_env_steps: u64,
+    /// Wall seconds of this generation.
+    pub wall_seconds: f64,
+    /// Per-stage wall seconds.
+    pub times: StageTimes,
+    /// Per-level mean training fitness (return minus L2 decay).
+    pub train_fitness_mean: Vec<f64>,
+    /// Per-level best training fitness.
+    pub train_fitness_max: Vec<f64>,
+    /// Per-level evaluation return of the means.
+    pub eval_return: Vec<f64>,
+    /// Evaluation success rate.
+    pub eval_success: f64,
+    /// Evaluation median NMI.
+    pub eval_nmi_median: f64,
+    /// Running mean of the last 20 evaluation success rates.
+    pub success_running20: f64,
+    /// Per-level step size after the update.
+    pub sigma: Vec<f64>,
+    /// Environment steps of the run so far.
+    pub total_env_steps: u64,
+}
+
+/// The CSV header for `levels` levels.
+pub fn header(levels: usize) -> String {
+    let mut h = vec![
+        "generation".to_string(),
+        "env_steps".into(),
+        "train_env_steps".into(),
+        "wall_seconds".into(),
+        "ask_seconds".into(),
+        "episodes_seconds".into(),
+        "tell_seconds".into(),
+        "eval_seconds".into(),
+    ];
+    for l in 0..levels {
+        h.push(format!("train_fitness_mean_l{l}"));
+        h.push(format!("train_fitness_max_l{l}"));
+        h.push(format!("eval_return_l{l}"));
+        h.push(format!("sigma_l{l}"));
+    }
+    for c in ["eval_success", "eval_nmi_median", "success_running20", "total_env_steps"] {
+        h.push(c.into());
+    }
+    h.join(",")
+}
+
+fn row(r: &GenerationRecord) -> String {
+    let mut v = vec![
+        r.generation.to_string(),
+        r.env_steps.to_string(),
+        r.train_env_steps.to_string(),
+        format!("{:.6}", r.wall_seconds),
+        format!("{:.6}", r.times.ask),
+        format!("{:.6}", r.times.episodes),
+        format!("{:.6}", r.times.tell),
+        format!("{:.6}", r.times.eval),
+    ];
+    for l in 0..r.sigma.len() {
+        v.push(num(r.train_fitness_mean[l]));
+        v.push(num(r.train_fitness_max[l]));
+        v.push(num(r.eval_return[l]));
+        v.push(num(r.sigma[l]));
+    }
+    v.push(num(r.eval_success));
+    v.push(num(r.eval_nmi_median));
+    v.push(num(r.success_running20));
+    v.push(r.total_env_steps.to_string());
+    v.join(",")
+}
+
+fn num(x: f64) -> String {
+    if x.is_nan() {
+        String::new()
+    } else {
+        format!("{x:.6}")
+    }
+}
+
+/// The metrics file of a run.
+pub struct MetricsCsv {
+    file: File,
+    #[allow(dead_code)]
+    path: PathBuf,
+}
+
+impl MetricsCsv {
+    /// Creates the file with its header.
+    pub fn create(path: &Path, levels: usize) -> std::io::Result<Self> {
+        let mut file = File::create(path)?;
+        writeln!(file, "{}", header(levels))?;
+        file.sync_data()?;
+        Ok(MetricsCsv {
+            file,
+            path: path.to_path_buf(),
+        })
+    }
+
+    /// Reopens for appending after keeping only the rows of generations
+    /// `< generations_done` (rows written after the checkpoint are dropped,
+    /// so a resumed run neither repeats nor loses a generation).
+    pub fn reopen(path: &Path, levels: usize, generations_done: u64) -> std::io::Result<Self> {
+        let want = header(levels);
+        let mut kept = vec![want.clone()];
+        if let Ok(f) = File::open(path) {
+            let mut lines = BufReader::new(f).lines();
+            if let Some(h) = lines.next() {
+                let h = h?;
+                if h != want {
+                    return Err(std::io::Error::other(format!(
+                        "header does not match this run's levels (expected `{want}`)"
+                    )));
+                }
+            }
+            for line in lines {
+                let line = line?;
+                let g: Option<u64> = line.split(',').next().and_then(|v| v.parse().ok());
+                match g {
+                    Some(g) if g < generations_done => kept.push(line),
+                    _ => {}
+                }
+            }
+        }
+        let body = kept.join("\n") + "\n";
+        fgrl_trainer::checkpoint::write_atomic(path, body.as_bytes())
+            .map_err(std::io::Error::other)?;
+        let file = OpenOptions::new().append(true).open(path)?;
+        Ok(MetricsCsv {
+            file,
+            path: path.to_path_buf(),
+        })
+    }
+
+    /// Appends one generation's row and flushes it to disk.
+    pub fn append(&mut self, r: &GenerationRecord) -> std::io::Result<()> {
+        writeln!(self.file, "{}", row(r))?;
+        self.file.flush()
+    }
+}

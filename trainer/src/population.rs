@@ -1,0 +1,434 @@
+//! The per-level optimiser of a hierarchy: one CMA-ES per level (the method)
+//! or one over all parameters (the "joint" ablation), with per-level fitness.
+//!
+//! Candidate `k` of a generation is the tuple (sample `k` of level 0, sample
+//! `k` of level 1, ...): levels are paired by index and all update every
+//! generation. The fitness told to level `l` is its own return minus
+//! `l2_decay × mean(θ_l²)`; the joint optimiser is told the top level's return.
+
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use serde::{Deserialize, Serialize};
+
+use crate::cmaes::{CmaConfig, CmaError, CmaEs, CmaState, CovarianceModel};
+
+/// How the hierarchy's parameters are split between optimisers.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum OptimizationMode {
+    /// One CMA-ES per level, each on its own return (the method).
+    #[default]
+    PerLevel,
+    /// One CMA-ES over all levels on the top level's return (ablation).
+    Joint,
+}
+
+/// Initial mean of the search distribution.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum InitialMean {
+    /// Uniform in [-1, 1] per coordinate (the reference code).
+    #[default]
+    Uniform,
+    /// All zeros.
+    Zeros,
+}
+
+/// Which covariance model (config spelling).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Covariance {
+    /// Diagonal (sep-CMA-ES), the default.
+    #[default]
+    Separable,
+    /// Full covariance, lazily decomposed off the critical path.
+    Full,
+}
+
+/// The `[optimizer]` table of a run config.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct OptimizerConfig {
+    /// Population size λ (candidates per generation).
+    #[serde(default = "default_population")]
+    pub population: usize,
+    /// Initial step size σ0.
+    #[serde(default = "default_sigma0")]
+    pub sigma0: f64,
+    /// Covariance model.
+    #[serde(default)]
+    pub covariance: Covariance,
+    /// Per-level or joint optimisation.
+    #[serde(default)]
+    pub mode: OptimizationMode,
+    /// L2 weight decay on each level's parameters.
+    #[serde(default = "default_l2")]
+    pub l2_decay: f64,
+    /// Initial mean.
+    #[serde(default)]
+    pub initial_mean: InitialMean,
+}
+
+fn default_population() -> usize {
+    64
+}
+fn default_sigma0() -> f64 {
+    0.25
+}
+fn default_l2() -> f64 {
+    0.01
+}
+
+impl Default for OptimizerConfig {
+    fn default() -> Self {
+        OptimizerConfig {
+            population: default_population(),
+            sigma0: default_sigma0(),
+            covariance: Covariance::default(),
+            mode: OptimizationMode::default(),
+            l2_decay: default_l2(),
+            initial_mean: InitialMean::default(),
+        }
+    }
+}
+
+/// Errors of the population trainer.
+#[derive(Debug, thiserror::Error)]
+pub enum TrainerError {
+    /// An optimiser failed.
+    #[error("CMA-ES of level {level}: {source}")]
+    Cma {
+        level: usize,
+        #[source]
+        source: CmaError,
+    },
+    /// Returns do not fit the generation.
+    #[error("returns: {0}")]
+    Returns(String),
+    /// A saved state does not fit the model.
+    #[error("trainer state: {0}")]
+    State(String),
+}
+
+/// One generation's candidates, tagged with the generation index.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Generation {
+    /// Generation index (0-based).
+    pub index: u64,
+    /// `candidates[k][l]`: level `l`'s parameters of candidate `k`.
+    pub candidates: Vec<Vec<Vec<f32>>>,
+}
+
+/// The serialisable state of a [`PopulationTrainer`].
+#[derive(Clone, Debug, Serialize, Deserialize)]
+pub struct TrainerState {
+    /// The configuration it was built with.
+    pub config: OptimizerConfig,
+    /// Parameter count of each level.
+    pub level_sizes: Vec<usize>,
+    /// Completed generations.
+    pub generation: u64,
+    /// One state per optimiser.
+    pub optimizers: Vec<CmaState>,
+}
+
+/// One CMA-ES per level (or one joint), ask/tell over per-level f32 vectors.
+#[derive(Debug)]
+pub struct PopulationTrainer {
+    config: OptimizerConfig,
+    level_sizes: Vec<usize>,
+    optimizers: Vec<CmaEs>,
+    generation: u64,
+}
+
+impl PopulationTrainer {
+    /// Builds the optimisers; level `l` uses seed `seed + l`.
+    pub fn new(
+        config: OptimizerConfig,
+        level_sizes: Vec<usize>,
+        seed: u64,
+    ) -> Result<Self, TrainerError> {
+        let model = match config.covariance {
+            Covariance::Separable => CovarianceModel::Separable,
+            Covariance::Full => CovarianceModel::Full,
+        };
+        let dims: Vec<usize> = match config.mode {
+            OptimizationMode::PerLevel => level_sizes.clone(),
+            OptimizationMode::Joint => vec![level_sizes.iter().sum()],
+        };
+        let mut optimizers = Vec::new();
+        for (l, &dim) in dims.iter().enumerate() {
+            let s = seed.wrapping_add(l as u64);
+            // The initial mean has its own stream so that it does not shift the sampling stream.
+            let mut rng = ChaCha8Rng::seed_from_u64(s ^ 0x6d65_616e_5f69_6e69);
+            let mean0: Vec<f64> = match config.initial_mean {
+                InitialMean::Uniform => (0..dim).map(|_| rng.random_range(-1.0..1.0)).collect(),
+                InitialMean::Zeros => vec![0.0; dim],
+            };
+            let cfg = CmaConfig {
+                dim,
+                population: config.population,
+                sigma0: config.sigma0,
+                model,
+                seed: s,
+            };
+            optimizers.push(
+                CmaEs::new(cfg, mean0).map_err(|source| TrainerError::Cma { level: l, source })?,
+            );
+        }
+        Ok(PopulationTrainer {
+            config,
+            level_sizes,
+            optimizers,
+            generation: 0,
+        })
+    }
+
+    /// Restores a trainer; `level_sizes` must match the saved ones.
+    pub fn from_state(state: TrainerState, level_sizes: &[usize]) -> Result<Self, TrainerError> {
+        if state.level_sizes != level_sizes {
+            return Err(TrainerError::State(format!(
+                "saved for levels of sizes {:?}, the model has {:?}",
+                state.level_sizes, level_sizes
+            )));
+        }
+        let optimizers = state
+            .optimizers
+            .into_iter()
+            .enumerate()
+            .map(|(l, s)| {
+                CmaEs::from_state(s).map_err(|source| TrainerError::Cma { level: l, source })
+            })
+            .collect::<Result<Vec<_>, _>>()?;
+        Ok(PopulationTrainer {
+            config: state.config,
+            level_sizes: state.level_sizes,
+            optimizers,
+            generation: state.generation,
+        })
+    }
+
+    /// The whole state, for checkpoints.
+    pub fn state(&self) -> TrainerState {
+        TrainerState {
+            config: self.config.clone(),
+            level_sizes: self.level_sizes.clone(),
+            generation: self.generation,
+            optimizers: self.optimizers.iter().map(|o| o.state()).collect(),
+        }
+    }
+
+    /// The configuration.
+    pub fn config(&self) -> &OptimizerConfig {
+        &self.config
+    }
+    /// Completed generations.
+    pub fn generation(&self) -> u64 {
+        self.generation
+    }
+    /// Population size.
+    pub fn population(&self) -> usize {
+        self.config.population
+    }
+    /// Parameter count of each level.
+    pub fn level_sizes(&self) -> &[usize] {
+        &self.level_sizes
+    }
+
+    /// The candidates of the current generation (the same ones until [`tell`](Self::tell)).
+    pub fn ask(&mut self) -> Generation {
+        let lambda = self.config.population;
+        let mut candidates = vec![Vec::with_capacity(self.level_sizes.len()); lambda];
+        match self.config.mode {
+            OptimizationMode::PerLevel => {
+                for opt in &mut self.optimizers {
+                    for (k, x) in opt.ask().iter().enumerate() {
+                        candidates[k].push(x.iter().map(|&v| v as f32).collect());
+                    }
+                }
+            }
+            OptimizationMode::Joint => {
+                let xs = self.optimizers[0].ask();
+                for (k, x) in xs.iter().enumerate() {
+                    candidates[k] = split(x, &self.level_sizes);
+                }
+            }
+        }
+        Generation {
+            index: self.generation,
+            candidates,
+        }
+    }
+
+    /// Tells the per-candidate, per-level returns (higher is better) of the
+    /// generation from [`ask`](Self::ask). Returns the fitness (return minus
+    /// L2 decay) of each optimiser, `[optimizer][candidate]`.
+    pub fn tell(
+        &mut self,
+        generation: &Generation,
+        returns: &[Vec<f64>],
+    ) -> Result<Vec<Vec<f64>>, TrainerError> {
+        if generation.index != self.generation {
+            return Err(TrainerError::Returns(format!(
+                "returns are for generation {}, the trainer is at generation {}",
+                generation.index, self.generation
+            )));
+        }
+        let lambda = self.config.population;
+        let levels = self.level_sizes.len();
+        if returns.len() != lambda {
+            return Err(TrainerError::Returns(format!(
+                "{} candidates' returns given, the population is {lambda}",
+                returns.len()
+            )));
+        }
+        if let Some((k, r)) = returns.iter().enumerate().find(|(_, r)| r.len() != levels) {
+            return Err(TrainerError::Returns(format!(
+                "candidate {k}: {} level returns given, the model has {levels} levels",
+                r.len()
+            )));
+        }
+        let l2 = self.config.l2_decay;
+        let mut all = Vec::new();
+        match self.config.mode {
+            OptimizationMode::PerLevel => {
+                for (l, opt) in self.optimizers.iter_mut().enumerate() {
+                    let fit: Vec<f64> = (0..lambda)
+                        .map(|k| returns[k][l] - l2 * mean_square(&generation.candidates[k][l]))
+                        .collect();
+                    let neg: Vec<f64> = fit.iter().map(|f| -f).collect();
+                    opt.tell(&neg)
+                        .map_err(|source| TrainerError::Cma { level: l, source })?;
+                    all.push(fit);
+                }
+            }
+            OptimizationMode::Joint => {
+                let fit: Vec<f64> = (0..lambda)
+                    .map(|k| {
+                        let all: Vec<f32> = generation.candidates[k].concat();
+                        returns[k][levels - 1] - l2 * mean_square(&all)
+                    })
+                    .collect();
+                let neg: Vec<f64> = fit.iter().map(|f| -f).collect();
+                self.optimizers[0]
+                    .tell(&neg)
+                    .map_err(|source| TrainerError::Cma { level: 0, source })?;
+                all.push(fit);
+            }
+        }
+        self.generation += 1;
+        Ok(all)
+    }
+
+    /// The current means, one vector per level.
+    pub fn means(&self) -> Vec<Vec<f32>> {
+        match self.config.mode {
+            OptimizationMode::PerLevel => self
+                .optimizers
+                .iter()
+                .map(|o| o.mean().iter().map(|&v| v as f32).collect())
+                .collect(),
+            OptimizationMode::Joint => split(self.optimizers[0].mean(), &self.level_sizes),
+        }
+    }
+
+    /// Step size of each level (the joint optimiser's for every level in joint mode).
+    pub fn sigmas(&self) -> Vec<f64> {
+        match self.config.mode {
+            OptimizationMode::PerLevel => self.optimizers.iter().map(|o| o.sigma()).collect(),
+            OptimizationMode::Joint => vec![self.optimizers[0].sigma(); self.level_sizes.len()],
+        }
+    }
+}
+
+fn split(x: &[f64], sizes: &[usize]) -> Vec<Vec<f32>> {
+    let mut out = Vec::with_capacity(sizes.len());
+    let mut at = 0;
+    for &s in sizes {
+        out.push(x[at..at + s].iter().map(|&v| v as f32).collect());
+        at += s;
+    }
+    out
+}
+
+fn mean_square(x: &[f32]) -> f64 {
+    if x.is_empty() {
+        return 0.0;
+    }
+    x.iter().map(|&v| (v as f64) * (v as f64)).sum::<f64>() / x.len() as f64
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn quad_returns(g: &Generation) -> Vec<Vec<f64>> {
+        g.candidates
+            .iter()
+            .map(|c| {
+                c.iter()
+                    .map(|p| -p.iter().map(|&v| ((v - 0.3) as f64).powi(2)).sum::<f64>())
+                    .collect()
+            })
+            .collect()
+    }
+
+    #[test]
+    fn per_level_optimisers_improve_their_own_return() {
+        let cfg = OptimizerConfig {
+            population: 16,
+            sigma0: 0.3,
+            l2_decay: 0.0,
+            ..Default::default()
+        };
+        let mut t = PopulationTrainer::new(cfg, vec![5, 3], 1).unwrap();
+        for _ in 0..150 {
+            let g = t.ask();
+            let r = quad_returns(&g);
+            t.tell(&g, &r).unwrap();
+        }
+        for m in t.means() {
+            for v in m {
+                assert!((v - 0.3).abs() < 0.05, "{v}");
+            }
+        }
+    }
+
+    #[test]
+    fn state_round_trip_continues_identically() {
+        for mode in [OptimizationMode::PerLevel, OptimizationMode::Joint] {
+            let cfg = OptimizerConfig {
+                population: 8,
+                mode,
+                ..Default::default()
+            };
+            let mut a = PopulationTrainer::new(cfg, vec![4, 6, 2], 9).unwrap();
+            for _ in 0..3 {
+                let g = a.ask();
+                a.tell(&g, &quad_returns(&g)).unwrap();
+            }
+            let mut b = PopulationTrainer::from_state(a.state(), &[4, 6, 2]).unwrap();
+            for _ in 0..3 {
+                let (ga, gb) = (a.ask(), b.ask());
+                assert_eq!(ga, gb);
+                a.tell(&ga, &quad_returns(&ga)).unwrap();
+                b.tell(&gb, &quad_returns(&gb)).unwrap();
+            }
+            assert_eq!(a.means(), b.means());
+            assert!(PopulationTrainer::from_state(a.state(), &[4, 6]).is_err());
+        }
+    }
+
+    #[test]
+    fn wrong_returns_are_refused() {
+        let mut t = PopulationTrainer::new(OptimizerConfig::default(), vec![3, 2], 0).unwrap();
+        let g = t.ask();
+        let msg = t.tell(&g, &vec![vec![0.0; 2]; 5]).unwrap_err().to_string();
+        assert!(msg.contains("population is 64"), "{msg}");
+        let msg = t.tell(&g, &vec![vec![0.0; 3]; 64]).unwrap_err().to_string();
+        assert!(msg.contains("2 levels"), "{msg}");
+        let mut stale = g.clone();
+        stale.index = 5;
+        assert!(t.tell(&stale, &vec![vec![0.0; 2]; 64]).is_err());
+    }
+}
