@@ -13,6 +13,8 @@
 
 pub mod clustering;
 pub mod metrics;
+#[cfg(feature = "mujoco")]
+pub mod mujoco;
 
 use serde::{Deserialize, Serialize};
 
