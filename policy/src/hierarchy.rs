@@ -202,26 +202,27 @@ impl Hierarchy {
             let level = li + 1;
             let mut per_node = Vec::new();
             for node in &fl.nodes {
-                let refs: Vec<(usize, usize)> = match &node.children {
-                    Children::All(s) if s == "all" => {
-                        (0..level_names[level - 1].len()).map(|i| (level - 1, i)).collect()
-                    }
-                    Children::All(s) => {
-                        return Err(invalid(
-                            &node.name,
-                            format!("children = \"{s}\": expected a list or \"all\""),
-                        ))
-                    }
-                    Children::List(list) => {
-                        let mut out = Vec::new();
-                        for r in list {
-                            out.push(resolve(r, level - 1, &level_names, &where_is).map_err(
-                                |m| invalid(&node.name, format!("child `{r}`: {m}")),
-                            )?);
+                let refs: Vec<(usize, usize)> =
+                    match &node.children {
+                        Children::All(s) if s == "all" => (0..level_names[level - 1].len())
+                            .map(|i| (level - 1, i))
+                            .collect(),
+                        Children::All(s) => {
+                            return Err(invalid(
+                                &node.name,
+                                format!("children = \"{s}\": expected a list or \"all\""),
+                            ))
                         }
-                        out
-                    }
-                };
+                        Children::List(list) => {
+                            let mut out = Vec::new();
+                            for r in list {
+                                out.push(resolve(r, level - 1, &level_names, &where_is).map_err(
+                                    |m| invalid(&node.name, format!("child `{r}`: {m}")),
+                                )?);
+                            }
+                            out
+                        }
+                    };
                 if refs.is_empty() {
                     return Err(invalid(&node.name, "has no children".into()));
                 }
@@ -631,7 +632,10 @@ mod tests {
         "#;
         let err = Hierarchy::from_toml_str(text, "h.toml", &workers(3)).unwrap_err();
         let msg = err.to_string();
-        assert!(msg.contains("h.toml") && msg.contains("`w2`") && msg.contains("no supervisor"), "{msg}");
+        assert!(
+            msg.contains("h.toml") && msg.contains("`w2`") && msg.contains("no supervisor"),
+            "{msg}"
+        );
     }
 
     #[test]
@@ -643,7 +647,10 @@ mod tests {
         let msg = Hierarchy::from_toml_str(text, "h.toml", &workers(3))
             .unwrap_err()
             .to_string();
-        assert!(msg.contains("`m`") && msg.contains("index 7 out of range"), "{msg}");
+        assert!(
+            msg.contains("`m`") && msg.contains("index 7 out of range"),
+            "{msg}"
+        );
     }
 
     #[test]
@@ -657,7 +664,10 @@ mod tests {
         let msg = Hierarchy::from_toml_str(text, "h.toml", &workers(2))
             .unwrap_err()
             .to_string();
-        assert!(msg.contains("cycle") && msg.contains("a -> b -> a"), "{msg}");
+        assert!(
+            msg.contains("cycle") && msg.contains("a -> b -> a"),
+            "{msg}"
+        );
     }
 
     #[test]
@@ -670,7 +680,10 @@ mod tests {
         let msg = Hierarchy::from_toml_str(text, "h.toml", &workers(2))
             .unwrap_err()
             .to_string();
-        assert!(msg.contains("h.toml") && msg.contains("goal_perod"), "{msg}");
+        assert!(
+            msg.contains("h.toml") && msg.contains("goal_perod"),
+            "{msg}"
+        );
         let text = r#"
             [[levels]]
             nodes = [{ name = "m", children = ["w0", "wx"] }]
@@ -678,7 +691,10 @@ mod tests {
         let msg = Hierarchy::from_toml_str(text, "h.toml", &workers(2))
             .unwrap_err()
             .to_string();
-        assert!(msg.contains("`wx`") && msg.contains("no node of that name"), "{msg}");
+        assert!(
+            msg.contains("`wx`") && msg.contains("no node of that name"),
+            "{msg}"
+        );
     }
 
     #[test]

@@ -275,10 +275,12 @@ impl Policy {
         let rep = config.representation;
         let hid = config.hidden;
         let outputs = env.action_space.policy_outputs();
-        let upper = config.upper_goal_dim.unwrap_or(match config.goal_activation {
-            GoalActivation::Softmax => env.state_dim,
-            GoalActivation::Tanh => rep,
-        });
+        let upper = config
+            .upper_goal_dim
+            .unwrap_or(match config.goal_activation {
+                GoalActivation::Softmax => env.state_dim,
+                GoalActivation::Tanh => rep,
+            });
         let goal_dims: Vec<usize> = (0..top)
             .map(|l| if l == 0 { env.state_dim } else { upper })
             .collect();
@@ -451,7 +453,13 @@ impl Policy {
 
     /// One step: reads the observation batch of one environment, writes its
     /// action batch (`EnvSpec::action_len()` values). Allocation-free.
-    pub fn act(&self, params: &[&[f32]], obs: &[f32], state: &mut PolicyState, actions: &mut [f32]) {
+    pub fn act(
+        &self,
+        params: &[&[f32]],
+        obs: &[f32],
+        state: &mut PolicyState,
+        actions: &mut [f32],
+    ) {
         debug_assert_eq!(obs.len(), self.num_nodes * self.obs_dim);
         // Remember the node states for the worker intrinsic reward.
         for i in 0..self.num_nodes {
@@ -558,7 +566,14 @@ impl Policy {
         self.encode_workers(params[0], obs, &mut st.h0[0]);
         for l in 1..=max_h0 {
             let (lower, upper) = st.h0.split_at_mut(l);
-            self.encode_level(l, params[l], &lower[l - 1], &mut upper[0], &mut st.side_a, &mut st.hidden);
+            self.encode_level(
+                l,
+                params[l],
+                &lower[l - 1],
+                &mut upper[0],
+                &mut st.side_a,
+                &mut st.hidden,
+            );
         }
         // Message passing on the levels that need final representations.
         for l in 0..top.max(1) {
@@ -589,7 +604,12 @@ impl Policy {
                 inp[..gd].copy_from_slice(&st.goals[0][i * gd..(i + 1) * gd]);
             }
             inp[gd..].copy_from_slice(&st.hf[0][i * rep..(i + 1) * rep]);
-            mu.forward(params[0], &st.input[..gd + rep], &mut st.hidden, &mut st.out[..no]);
+            mu.forward(
+                params[0],
+                &st.input[..gd + rep],
+                &mut st.hidden,
+                &mut st.out[..no],
+            );
             let (o, a) = (&mut st.out[..no], &mut actions[i * aw..(i + 1) * aw]);
             self.write_action(o, a);
         }
@@ -853,8 +873,11 @@ impl Policy {
                             let h = &upper[0][k * rep..(k + 1) * rep];
                             let g = &st.goals[l][k * gd..(k + 1) * gd];
                             let m = rep.min(gd);
-                            let (gg, hh, gh) =
-                                (dot(&g[..m], &g[..m]), dot(&h[..m], &h[..m]), dot(&g[..m], &h[..m]));
+                            let (gg, hh, gh) = (
+                                dot(&g[..m], &g[..m]),
+                                dot(&h[..m], &h[..m]),
+                                dot(&g[..m], &h[..m]),
+                            );
                             if gg > 0.0 && hh > 0.0 {
                                 sum += 1.0 + gh / (gg.sqrt() * hh.sqrt());
                             }

@@ -53,7 +53,15 @@ fn clustering_spec(beta: usize, n_beta: usize) -> (EnvSpec, Vec<usize>) {
 }
 
 fn walker_spec() -> EnvSpec {
-    let names = ["torso", "thigh", "leg", "foot", "thigh_left", "leg_left", "foot_left"];
+    let names = [
+        "torso",
+        "thigh",
+        "leg",
+        "foot",
+        "thigh_left",
+        "leg_left",
+        "foot_left",
+    ];
     EnvSpec {
         name: "walker".into(),
         graph: AgentGraph {
@@ -101,8 +109,8 @@ fn walker_hierarchy(spec: &EnvSpec) -> Hierarchy {
 #[test]
 fn clustering_fgnn_counts_match_reference() {
     let (spec, comm) = clustering_spec(2, 10);
-    let h = Hierarchy::communities(&spec.graph.node_names, &spec.graph.edges, &comm, [5, 10])
-        .unwrap();
+    let h =
+        Hierarchy::communities(&spec.graph.node_names, &spec.graph.edges, &comm, [5, 10]).unwrap();
     let p = Policy::new(&config(ModelKind::Fgnn), &spec, Some(h)).unwrap();
     assert_eq!(p.param_counts(), vec![2733, 4452, 3142]);
 }
@@ -130,9 +138,15 @@ fn walker_sized_counts_match_reference() {
     let mut c32 = config(ModelKind::Gnn);
     c32.hidden = 32;
     c32.representation = 32;
-    assert_eq!(Policy::new(&c32, &spec, None).unwrap().param_counts(), vec![4865]);
+    assert_eq!(
+        Policy::new(&c32, &spec, None).unwrap().param_counts(),
+        vec![4865]
+    );
     c32.kind = ModelKind::Ds;
-    assert_eq!(Policy::new(&c32, &spec, None).unwrap().param_counts(), vec![673]);
+    assert_eq!(
+        Policy::new(&c32, &spec, None).unwrap().param_counts(),
+        vec![673]
+    );
 }
 
 fn random_params(counts: &[usize], seed: u32) -> Vec<Vec<f32>> {
@@ -169,8 +183,8 @@ fn clustering_obs(spec: &EnvSpec, t: usize, labels: &[usize]) -> Vec<f32> {
 #[test]
 fn goals_are_held_for_their_period() {
     let (spec, comm) = clustering_spec(2, 10);
-    let h = Hierarchy::communities(&spec.graph.node_names, &spec.graph.edges, &comm, [5, 10])
-        .unwrap();
+    let h =
+        Hierarchy::communities(&spec.graph.node_names, &spec.graph.edges, &comm, [5, 10]).unwrap();
     let policy = Policy::new(&config(ModelKind::Fgnn), &spec, Some(h)).unwrap();
     let params = random_params(&policy.param_counts(), 7);
     let refs: Vec<&[f32]> = params.iter().map(|p| p.as_slice()).collect();
@@ -191,8 +205,14 @@ fn goals_are_held_for_their_period() {
     for t in 0..20 {
         let w0 = t - t % 5;
         let s0 = t - t % 10;
-        assert_eq!(worker_goals[t], worker_goals[w0], "worker goals changed at step {t}");
-        assert_eq!(sm_goals[t], sm_goals[s0], "sub-manager goals changed at step {t}");
+        assert_eq!(
+            worker_goals[t], worker_goals[w0],
+            "worker goals changed at step {t}"
+        );
+        assert_eq!(
+            sm_goals[t], sm_goals[s0],
+            "sub-manager goals changed at step {t}"
+        );
     }
     // ...and they do change when recomputed (the observation changed).
     assert_ne!(worker_goals[0], worker_goals[5]);
@@ -205,9 +225,15 @@ fn goals_are_held_for_their_period() {
 #[test]
 fn forward_and_intrinsic_do_not_allocate() {
     let (spec, comm) = clustering_spec(4, 10);
-    let h = Hierarchy::communities(&spec.graph.node_names, &spec.graph.edges, &comm, [5, 10])
-        .unwrap();
-    for kind in [ModelKind::Fgnn, ModelKind::Fds, ModelKind::Gnn, ModelKind::Ds, ModelKind::Mlp] {
+    let h =
+        Hierarchy::communities(&spec.graph.node_names, &spec.graph.edges, &comm, [5, 10]).unwrap();
+    for kind in [
+        ModelKind::Fgnn,
+        ModelKind::Fds,
+        ModelKind::Gnn,
+        ModelKind::Ds,
+        ModelKind::Mlp,
+    ] {
         let policy = Policy::new(&config(kind), &spec, Some(h.clone())).unwrap();
         let params = random_params(&policy.param_counts(), 3);
         let refs: Vec<&[f32]> = params.iter().map(|p| p.as_slice()).collect();
@@ -223,7 +249,12 @@ fn forward_and_intrinsic_do_not_allocate() {
             policy.intrinsic(&refs, IntrinsicKind::LabelMatch, &obs, &mut st, &mut r_int);
         }
         let after = allocs();
-        assert_eq!(after, before, "{kind:?}: {} allocations in 25 steps", after - before);
+        assert_eq!(
+            after,
+            before,
+            "{kind:?}: {} allocations in 25 steps",
+            after - before
+        );
         assert!(actions.iter().all(|&a| a == 0.0 || a == 1.0 || a == 2.0));
     }
 }
@@ -231,8 +262,8 @@ fn forward_and_intrinsic_do_not_allocate() {
 #[test]
 fn label_match_intrinsic_rewards_following_goals() {
     let (spec, comm) = clustering_spec(2, 10);
-    let h = Hierarchy::communities(&spec.graph.node_names, &spec.graph.edges, &comm, [5, 10])
-        .unwrap();
+    let h =
+        Hierarchy::communities(&spec.graph.node_names, &spec.graph.edges, &comm, [5, 10]).unwrap();
     let policy = Policy::new(&config(ModelKind::Fgnn), &spec, Some(h)).unwrap();
     let params = random_params(&policy.param_counts(), 11);
     let refs: Vec<&[f32]> = params.iter().map(|p| p.as_slice()).collect();

@@ -293,7 +293,14 @@ impl Experiment {
             let seeds: Vec<u64> = (0..self.config.run.eval_episodes as u64)
                 .map(|i| mix_seed(&[self.config.run.seed, generation.index, 2, i]))
                 .collect();
-            Some(evaluate(&self.pool, &self.proto, &self.policy, &self.config, &means, &seeds))
+            Some(evaluate(
+                &self.pool,
+                &self.proto,
+                &self.policy,
+                &self.config,
+                &means,
+                &seeds,
+            ))
         } else {
             None
         };
@@ -311,7 +318,8 @@ impl Experiment {
         self.progress.wall_seconds += wall;
         let success = eval.as_ref().map_or(f64::NAN, |e| e.success);
         self.progress.eval_success.push(success as f32);
-        let tail = &self.progress.eval_success[self.progress.eval_success.len().saturating_sub(20)..];
+        let tail =
+            &self.progress.eval_success[self.progress.eval_success.len().saturating_sub(20)..];
         let running20 = tail.iter().map(|&v| v as f64).sum::<f64>() / tail.len() as f64;
 
         // Best means by the top level's evaluation return.
@@ -371,8 +379,10 @@ impl Experiment {
                         let (k, e) = (j / epc, j % epc);
                         let who = if cfg.run.common_seeds { 0 } else { k as u64 };
                         let seed = mix_seed(&[cfg.run.seed, generation.index, 1, who, e as u64]);
-                        let params: Vec<&[f32]> =
-                            generation.candidates[k].iter().map(|p| p.as_slice()).collect();
+                        let params: Vec<&[f32]> = generation.candidates[k]
+                            .iter()
+                            .map(|p| p.as_slice())
+                            .collect();
                         slot.run_episode(policy, &params, &cfg.reward, seed)
                     },
                 )
@@ -447,9 +457,17 @@ pub fn summarize(results: &[EpisodeResult]) -> EvalSummary {
     nmis.sort_by(f64::total_cmp);
     EvalSummary {
         returns,
-        success: if succ.is_empty() { f64::NAN } else { mean(&succ) },
+        success: if succ.is_empty() {
+            f64::NAN
+        } else {
+            mean(&succ)
+        },
         nmi_median: median_sorted(&nmis),
-        nmi_mean: if nmis.is_empty() { f64::NAN } else { mean(&nmis) },
+        nmi_mean: if nmis.is_empty() {
+            f64::NAN
+        } else {
+            mean(&nmis)
+        },
         steps: results.iter().map(|r| r.steps).sum(),
         episodes: results.len(),
     }
@@ -479,7 +497,11 @@ pub fn load_best(run_dir: &Path) -> Result<BestParams, TrainError> {
 }
 
 /// Re-evaluates the best parameters of a run folder.
-pub fn eval_run(run_dir: &Path, episodes: usize, seed: u64) -> Result<(BestParams, EvalSummary), TrainError> {
+pub fn eval_run(
+    run_dir: &Path,
+    episodes: usize,
+    seed: u64,
+) -> Result<(BestParams, EvalSummary), TrainError> {
     let config = RunConfig::load(&run_dir.join(files::CONFIG), &[])?;
     let (proto, policy) = build_parts(&config)?;
     let best = load_best(run_dir)?;
@@ -488,7 +510,9 @@ pub fn eval_run(run_dir: &Path, episodes: usize, seed: u64) -> Result<(BestParam
         .check_params(&refs)
         .map_err(|e| run_dir_err(&run_dir.join(files::BEST), e))?;
     let pool = thread_pool(config.run.threads)?;
-    let seeds: Vec<u64> = (0..episodes as u64).map(|i| mix_seed(&[seed, 3, i])).collect();
+    let seeds: Vec<u64> = (0..episodes as u64)
+        .map(|i| mix_seed(&[seed, 3, i]))
+        .collect();
     let summary = evaluate(&pool, &proto, &policy, &config, &best.params, &seeds);
     Ok((best, summary))
 }

@@ -488,6 +488,18 @@ pub struct ClusteringConfig {
     /// Denominator of the cut loss.
     #[serde(default)]
     pub cut_denominator: CutDenominator,
+    /// Factor on the node coordinates in observations and node features
+    /// (1 = the reference's raw coordinates, which reach about ±2·sqrt(N)).
+    #[serde(default = "unit_scale")]
+    pub coordinate_scale: f32,
+    /// Divide the coordinates by their largest absolute value so that they lie
+    /// in [-1, 1] like the label one-hot (replaces `coordinate_scale`).
+    #[serde(default)]
+    pub normalize_coordinates: bool,
+}
+
+fn unit_scale() -> f32 {
+    1.0
 }
 
 impl ClusteringConfig {
@@ -500,6 +512,8 @@ impl ClusteringConfig {
             graph_file: None,
             max_steps: DEFAULT_MAX_STEPS,
             cut_denominator: CutDenominator::Volume,
+            coordinate_scale: 1.0,
+            normalize_coordinates: false,
         }
     }
 }
@@ -520,7 +534,7 @@ impl MinCutLosses {
     }
 }
 
-#[derive(Debug)]
+#[derive(Clone, Debug)]
 struct Shared {
     graph: CommunityGraph,
     spec: EnvSpec,
@@ -605,6 +619,7 @@ impl Shared {
 pub struct ClusteringEnv {
     shared: Arc<Shared>,
     cut_denominator: CutDenominator,
+    coordinate_scale: f32,
     labels: Vec<usize>,
     t: usize,
     solved: bool,
@@ -650,7 +665,35 @@ impl ClusteringEnv {
                 graph
             }
         };
-        Ok(Self::from_graph(graph, config.max_steps)?.with_cut_denominator(config.cut_denominator))
+        if !(config.coordinate_scale.is_finite() && config.coordinate_scale > 0.0) {
+            return Err(bad_param(
+                "coordinate_scale",
+                format!("{}; must be a positive number", config.coordinate_scale),
+            ));
+        }
+        let scale = if config.normalize_coordinates {
+            if config.coordinate_scale != 1.0 {
+                return Err(bad_param(
+                    "coordinate_scale",
+                    "set either coordinate_scale or normalize_coordinates, not both",
+                ));
+            }
+            let max = graph
+                .coords
+                .iter()
+                .flatten()
+                .fold(0.0f32, |m, v| m.max(v.abs()));
+            if max > 0.0 {
+                1.0 / max
+            } else {
+                1.0
+            }
+        } else {
+            config.coordinate_scale
+        };
+        Ok(Self::from_graph(graph, config.max_steps)?
+            .with_cut_denominator(config.cut_denominator)
+            .with_coordinate_scale(scale))
     }
 
     /// Builds the environment on a given graph with episode length
@@ -700,12 +743,27 @@ impl ClusteringEnv {
                 normalized_sum,
             }),
             cut_denominator: CutDenominator::Volume,
+            coordinate_scale: 1.0,
             labels: vec![0; n],
             t: 0,
             solved: false,
             done: true,
             scratch: vec![0; 2 * beta],
         })
+    }
+
+    /// Scales the coordinates seen in observations and node features.
+    pub fn with_coordinate_scale(mut self, scale: f32) -> Self {
+        self.coordinate_scale = scale;
+        let shared = Arc::make_mut(&mut self.shared);
+        shared.spec.graph.node_features = shared
+            .graph
+            .coords
+            .iter()
+            .flatten()
+            .map(|v| v * scale)
+            .collect();
+        self
     }
 
     /// Selects the cut-loss denominator.
@@ -807,8 +865,8 @@ impl ClusteringEnv {
             row[..beta].fill(0.0);
             row[l] = 1.0;
             row[beta] = time;
-            row[beta + 1] = c[0];
-            row[beta + 2] = c[1];
+            row[beta + 1] = c[0] * self.coordinate_scale;
+            row[beta + 2] = c[1] * self.coordinate_scale;
         }
     }
 }

@@ -1,0 +1,143 @@
+//! End-to-end training in one process: determinism and exact resume.
+
+mod common;
+
+use std::sync::atomic::{AtomicBool, Ordering};
+
+use fgrl_runtime::train::{files, Experiment};
+
+const SMALL: &[&str] = &[
+    "run.generations=6",
+    "optimizer.population=16",
+    "run.eval_episodes=8",
+    "run.seed=3",
+];
+
+#[test]
+fn same_seed_gives_the_same_metrics_twice() {
+    let (a, b) = (tempfile::tempdir().unwrap(), tempfile::tempdir().unwrap());
+    for dir in [&a, &b] {
+        let mut exp = Experiment::create(
+            common::config("configs/clustering/fgnn.toml", SMALL),
+            dir.path(),
+        )
+        .unwrap();
+        assert!(exp.run(&AtomicBool::new(false), |_| {}).unwrap());
+    }
+    let ra = common::deterministic_rows(&a.path().join(files::METRICS));
+    let rb = common::deterministic_rows(&b.path().join(files::METRICS));
+    assert_eq!(ra.len(), 6);
+    assert_eq!(ra, rb);
+    // A different seed gives different figures.
+    let c = tempfile::tempdir().unwrap();
+    let mut o = SMALL.to_vec();
+    o.push("run.seed=4");
+    let mut exp =
+        Experiment::create(common::config("configs/clustering/fgnn.toml", &o), c.path()).unwrap();
+    exp.run(&AtomicBool::new(false), |_| {}).unwrap();
+    assert_ne!(
+        common::deterministic_rows(&c.path().join(files::METRICS)),
+        ra
+    );
+}
+
+#[test]
+fn interrupted_run_resumes_without_losing_or_repeating_a_generation() {
+    for model in ["fgnn", "gnn"] {
+        let cfg = format!("configs/clustering/{model}.toml");
+        let whole = tempfile::tempdir().unwrap();
+        let mut exp = Experiment::create(common::config(&cfg, SMALL), whole.path()).unwrap();
+        exp.run(&AtomicBool::new(false), |_| {}).unwrap();
+
+        let cut = tempfile::tempdir().unwrap();
+        let stop = AtomicBool::new(false);
+        let mut exp = Experiment::create(common::config(&cfg, SMALL), cut.path()).unwrap();
+        let finished = exp
+            .run(&stop, |r| {
+                if r.generation == 2 {
+                    stop.store(true, Ordering::SeqCst);
+                }
+            })
+            .unwrap();
+        assert!(!finished);
+        assert_eq!(exp.generation(), 3);
+        drop(exp);
+        let status = std::fs::read_to_string(cut.path().join(files::STATUS)).unwrap();
+        assert!(status.contains("interrupted"), "{status}");
+
+        let mut exp = Experiment::resume(cut.path(), None).unwrap();
+        assert_eq!(exp.generation(), 3);
+        assert!(exp.run(&AtomicBool::new(false), |_| {}).unwrap());
+        let a = common::deterministic_rows(&whole.path().join(files::METRICS));
+        let b = common::deterministic_rows(&cut.path().join(files::METRICS));
+        let gens: Vec<&str> = b.iter().map(|r| r[0].as_str()).collect();
+        assert_eq!(gens, ["0", "1", "2", "3", "4", "5"], "{model}");
+        assert_eq!(
+            a, b,
+            "{model}: resumed run differs from the uninterrupted one"
+        );
+    }
+}
+
+#[test]
+fn rows_written_after_the_checkpoint_are_redone_identically() {
+    // A crash between the metrics row and the next checkpoint leaves rows
+    // past the checkpoint; resume drops them and recomputes them identically.
+    let whole = tempfile::tempdir().unwrap();
+    let mut o = SMALL.to_vec();
+    o.push("run.checkpoint_every=4");
+    let mut exp = Experiment::create(
+        common::config("configs/clustering/fgnn.toml", &o),
+        whole.path(),
+    )
+    .unwrap();
+    exp.run(&AtomicBool::new(false), |_| {}).unwrap();
+
+    let crashed = tempfile::tempdir().unwrap();
+    let mut exp = Experiment::create(
+        common::config("configs/clustering/fgnn.toml", &o),
+        crashed.path(),
+    )
+    .unwrap();
+    for _ in 0..6 {
+        exp.step_generation().unwrap();
+    }
+    // Simulated crash: no final checkpoint; the last one is after generation 4.
+    drop(exp);
+    let before = common::deterministic_rows(&crashed.path().join(files::METRICS));
+    assert_eq!(before.len(), 6);
+    let mut exp = Experiment::resume(crashed.path(), None).unwrap();
+    assert_eq!(exp.generation(), 4);
+    exp.run(&AtomicBool::new(false), |_| {}).unwrap();
+    assert_eq!(
+        common::deterministic_rows(&crashed.path().join(files::METRICS)),
+        common::deterministic_rows(&whole.path().join(files::METRICS))
+    );
+}
+
+#[test]
+fn every_model_trains_a_few_generations() {
+    for model in ["fgnn", "fds", "gnn", "ds", "mlp"] {
+        let dir = tempfile::tempdir().unwrap();
+        let cfg = common::config(
+            &format!("configs/clustering/{model}.toml"),
+            &[
+                "run.generations=2",
+                "optimizer.population=8",
+                "run.eval_episodes=4",
+            ],
+        );
+        let mut exp = Experiment::create(cfg, dir.path()).unwrap();
+        let mut recs = Vec::new();
+        exp.run(&AtomicBool::new(false), |r| recs.push(r.clone()))
+            .unwrap();
+        assert_eq!(recs.len(), 2, "{model}");
+        assert!(
+            recs.iter()
+                .all(|r| r.train_env_steps > 0 && r.eval_return.iter().all(|v| v.is_finite())),
+            "{model}"
+        );
+        let best = fgrl_runtime::train::load_best(dir.path()).unwrap();
+        assert_eq!(best.params.len(), exp.policy().num_levels(), "{model}");
+    }
+}
