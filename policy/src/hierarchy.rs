@@ -319,8 +319,8 @@ impl Hierarchy {
                 ),
             ));
         }
-        for l in 0..levels.len() {
-            levels[l].supervisors = vec![Vec::new(); levels[l].len()];
+        for level in levels.iter_mut() {
+            level.supervisors = vec![Vec::new(); level.len()];
         }
         for l in 1..levels.len() {
             if levels[l].goal_period == 0 {
@@ -353,6 +353,7 @@ impl Hierarchy {
                 }
             }
         }
+        #[allow(clippy::needless_range_loop)] // `l` names the level in messages
         for l in 0..levels.len() {
             let n = levels[l].len();
             let mut edges = Vec::new();

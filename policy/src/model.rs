@@ -545,7 +545,7 @@ impl Policy {
     /// Which sender levels recompute their goals at step `t`.
     #[inline]
     fn recomputes(&self, level: usize, t: usize) -> bool {
-        t % self.hierarchy.levels[level].goal_period == 0
+        t.is_multiple_of(self.hierarchy.levels[level].goal_period)
     }
 
     fn act_graph(&self, params: &[&[f32]], obs: &[f32], st: &mut PolicyState, actions: &mut [f32]) {

@@ -60,8 +60,12 @@ pub fn softmax_inplace(x: &mut [f32]) {
     }
 }
 
-/// A linear layer `y = W x (+ b)` stored at offsets of a flat parameter vector;
-/// `W` is row-major `[outputs × inputs]`, the bias follows it.
+/// A linear layer `y = W x (+ b)` stored at offsets of a flat parameter vector.
+///
+/// The weight is stored input-major (`Wᵀ`, `[inputs × outputs]`): the column of
+/// `W` that input `c` multiplies is contiguous, so a product is a sequence of
+/// `y += x[c] · W[:, c]` over contiguous outputs (vectorises without
+/// horizontal sums), and a block of inputs is a contiguous slice. The bias follows.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub struct Linear {
     /// Offset of the weight matrix.
@@ -84,28 +88,27 @@ impl Linear {
     #[inline]
     pub fn forward(&self, p: &[f32], x: &[f32], y: &mut [f32]) {
         debug_assert_eq!(x.len(), self.inputs);
-        let w = &p[self.weight..self.weight + self.inputs * self.outputs];
-        for (r, yr) in y[..self.outputs].iter_mut().enumerate() {
-            *yr = dot(&w[r * self.inputs..(r + 1) * self.inputs], x);
+        let y = &mut y[..self.outputs];
+        match self.bias {
+            Some(b) => y.copy_from_slice(&p[b..b + self.outputs]),
+            None => y.fill(0.0),
         }
-        self.add_bias(p, y);
+        self.forward_block(p, 0, x, y, true);
     }
 
     /// `y (+)= W[:, cols] x`: the product with a column block of the weight
     /// (a slice of the input), without bias. `accumulate` adds instead of overwriting.
     #[inline]
     pub fn forward_block(&self, p: &[f32], col: usize, x: &[f32], y: &mut [f32], accumulate: bool) {
-        let w = &p[self.weight..self.weight + self.inputs * self.outputs];
-        let len = x.len();
-        debug_assert!(col + len <= self.inputs);
-        for (r, yr) in y[..self.outputs].iter_mut().enumerate() {
-            let row = &w[r * self.inputs + col..r * self.inputs + col + len];
-            let v = dot(row, x);
-            if accumulate {
-                *yr += v;
-            } else {
-                *yr = v;
-            }
+        let o = self.outputs;
+        debug_assert!(col + x.len() <= self.inputs);
+        let y = &mut y[..o];
+        if !accumulate {
+            y.fill(0.0);
+        }
+        let w = &p[self.weight + col * o..self.weight + (col + x.len()) * o];
+        for (xc, wc) in x.iter().zip(w.chunks_exact(o)) {
+            axpy(*xc, wc, y);
         }
     }
 

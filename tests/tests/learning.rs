@@ -1,10 +1,10 @@
 //! The learning test: FGNN solves graph clustering with beta = 2, N_beta = 10.
 //!
-//! Budget: 300 generations of 64 candidates x 2 episodes (seed 1, the committed
+//! Budget: 300 generations of 64 candidates x 4 episodes (seed 1, the committed
 //! config). "Solved" is the paper's criterion: the running mean of the last 20
 //! evaluation success rates (64 episodes each, with the CMA means) exceeds 95%.
-//! Measured here: first generation at >= 95% success 93, solved at generation
-//! 140 (about 1 minute on 2 cores).
+//! Measured here: first generation at >= 95% success 78, solved at generation
+//! 115 (one to two minutes on 2 cores).
 
 mod common;
 
