@@ -7,6 +7,8 @@ use serde::{Deserialize, Serialize};
 
 use fgrl_policy::{ModelConfig, RewardConfig};
 use fgrl_sim::clustering::ClusteringConfig;
+#[cfg(feature = "mujoco")]
+use fgrl_sim::mujoco::MujocoConfig;
 use fgrl_trainer::OptimizerConfig;
 
 /// Errors of configuration loading.
@@ -71,9 +73,15 @@ fn default_eval() -> usize {
 pub enum EnvConfig {
     /// The synthetic graph clustering task.
     Clustering(ClusteringConfig),
+    /// A modular MuJoCo locomotion agent (feature `mujoco`); a relative
+    /// `model_file` is relative to the config file.
+    #[cfg(feature = "mujoco")]
+    Mujoco(MujocoConfig),
 }
 
-/// The `[hierarchy]` table.
+/// The `[hierarchy]` table. Feudal models (FGNN, FDS) need one; flat models
+/// (GNN, DS, MLP) do not use it, so a feudal config stays valid under
+/// `--set model.kind=gnn` (see [`RunConfig::notes`]).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(tag = "kind", rename_all = "kebab-case", deny_unknown_fields)]
 pub enum HierarchyConfig {
@@ -108,6 +116,10 @@ pub struct RunConfig {
     /// Optimiser.
     #[serde(default)]
     pub optimizer: OptimizerConfig,
+    /// The process graph of `fgrl launch` (validated by
+    /// [`crate::ipc::graph::ProcessGraph::from_config`]; `fgrl train` ignores it).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub processes: Option<toml::Table>,
 }
 
 fn no_hierarchy() -> HierarchyConfig {
@@ -137,7 +149,9 @@ impl RunConfig {
             path: origin.to_string(),
             message,
         };
-        let mut value: toml::Table = text.parse().map_err(|e: toml::de::Error| invalid(e.to_string()))?;
+        let mut value: toml::Table = text
+            .parse()
+            .map_err(|e: toml::de::Error| invalid(e.to_string()))?;
         for o in overrides {
             apply_override(&mut value, o).map_err(|m| invalid(format!("--set {o}: {m}")))?;
         }
@@ -166,6 +180,12 @@ impl RunConfig {
                     fix(p);
                 }
             }
+            #[cfg(feature = "mujoco")]
+            EnvConfig::Mujoco(c) => {
+                if let Some(p) = &mut c.model_file {
+                    fix(p);
+                }
+            }
         }
     }
 
@@ -186,23 +206,40 @@ impl RunConfig {
         if !(self.optimizer.sigma0 > 0.0 && self.optimizer.sigma0.is_finite()) {
             return Err("optimizer.sigma0 must be a positive number".into());
         }
-        let feudal = self.model.kind.is_feudal();
-        match (&self.hierarchy, feudal) {
-            (HierarchyConfig::None, true) => {
-                return Err(format!(
-                    "model.kind = {:?} needs a hierarchy: set hierarchy.kind",
-                    self.model.kind
-                ))
+        if self.model.kind.is_feudal() {
+            match &self.hierarchy {
+                HierarchyConfig::None => {
+                    return Err(format!(
+                        "model.kind = {:?} needs a hierarchy: set hierarchy.kind",
+                        self.model.kind
+                    ))
+                }
+                HierarchyConfig::Communities if !matches!(self.env, EnvConfig::Clustering(_)) => {
+                    return Err(
+                        "hierarchy.kind = \"communities\" needs env.kind = \"clustering\"".into(),
+                    )
+                }
+                _ => {}
             }
-            (h, false) if *h != HierarchyConfig::None => {
-                return Err(format!(
-                    "model.kind = {:?} is flat: set hierarchy.kind = \"none\"",
-                    self.model.kind
-                ))
-            }
-            _ => {}
         }
         Ok(())
+    }
+
+    /// True when the config has a hierarchy that its (flat) model does not use.
+    pub fn hierarchy_unused(&self) -> bool {
+        !self.model.kind.is_feudal() && self.hierarchy != HierarchyConfig::None
+    }
+
+    /// Remarks worth printing at the start of a run (nothing is wrong).
+    pub fn notes(&self) -> Vec<String> {
+        let mut notes = Vec::new();
+        if self.hierarchy_unused() {
+            notes.push(format!(
+                "model.kind = {:?} is flat: the [hierarchy] table is not used (one level, extrinsic return only)",
+                self.model.kind
+            ));
+        }
+        notes
     }
 
     /// The resolved config as TOML text (what a run folder keeps).
@@ -266,16 +303,32 @@ mod tests {
 
     #[test]
     fn loads_with_defaults_and_overrides() {
-        let c = RunConfig::from_toml_str(BASE, "x.toml", &["env.beta=4".into(), "run.seed=7".into()], None)
-            .unwrap();
+        let c = RunConfig::from_toml_str(
+            BASE,
+            "x.toml",
+            &["env.beta=4".into(), "run.seed=7".into()],
+            None,
+        )
+        .unwrap();
         assert_eq!(c.optimizer.population, 64);
         assert_eq!(c.run.seed, 7);
         match &c.env {
             EnvConfig::Clustering(e) => assert_eq!(e.beta, 4),
+            #[allow(unreachable_patterns)]
+            _ => panic!("clustering expected"),
         }
         // Round trip through the resolved form.
         let again = RunConfig::from_toml_str(&c.to_toml(), "resolved", &[], None).unwrap();
         assert_eq!(again, c);
+    }
+
+    #[test]
+    fn flat_models_leave_the_hierarchy_unused() {
+        let c = RunConfig::from_toml_str(BASE, "x.toml", &["model.kind=gnn".into()], None).unwrap();
+        assert!(c.hierarchy_unused());
+        assert!(c.notes()[0].contains("flat"), "{:?}", c.notes());
+        let c = RunConfig::from_toml_str(BASE, "x.toml", &[], None).unwrap();
+        assert!(!c.hierarchy_unused() && c.notes().is_empty());
     }
 
     #[test]
@@ -288,10 +341,10 @@ mod tests {
             .unwrap_err()
             .to_string();
         assert!(msg.contains("hiden"), "{msg}");
-        let msg = RunConfig::from_toml_str(BASE, "x.toml", &["model.kind=gnn".into()], None)
+        let msg = RunConfig::from_toml_str(BASE, "x.toml", &["hierarchy.kind=none".into()], None)
             .unwrap_err()
             .to_string();
-        assert!(msg.contains("flat"), "{msg}");
+        assert!(msg.contains("needs a hierarchy"), "{msg}");
         let msg = RunConfig::from_toml_str(BASE, "x.toml", &["oops".into()], None)
             .unwrap_err()
             .to_string();

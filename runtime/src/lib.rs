@@ -2,14 +2,22 @@
 //!
 //! Owns run configs ([`config`]), episodes ([`rollout`]: sim → policy → sim,
 //! per-level returns), the in-process training loop with its run folder
-//! ([`train`], [`metrics`]) and the benchmarks ([`bench`]).
+//! ([`train`], [`metrics`]), evaluation trajectories ([`trajectory`]) and the
+//! benchmarks ([`bench`], [`bench_mujoco`]). The cargo feature `mujoco`
+//! (default) adds the modular MuJoCo environments (`env.kind = "mujoco"`).
 //!
 //! The runtime is the only crate that knows all others; `sim`, `policy` and
 //! `trainer` never see each other except through the message-shaped values
 //! passed here (observation and action batches, parameter vectors, returns).
 
 pub mod bench;
+pub mod bench_mujoco;
+pub mod cli;
 pub mod config;
+pub mod ipc;
+pub mod launch;
 pub mod metrics;
+pub mod roles;
 pub mod rollout;
 pub mod train;
+pub mod trajectory;

@@ -12,9 +12,14 @@ use fgrl_runtime::bench::{run_suite, ClusteringBench};
 use fgrl_runtime::config::RunConfig;
 use fgrl_runtime::metrics::GenerationRecord;
 use fgrl_runtime::train::{eval_run, Experiment};
+use fgrl_runtime::trajectory::write_trajectory;
 
 #[derive(Parser)]
-#[command(name = "fgrl", version, about = "Feudal Graph Reinforcement Learning: train pyramids of policies with per-level CMA-ES")]
+#[command(
+    name = "fgrl",
+    version,
+    about = "Feudal Graph Reinforcement Learning: train pyramids of policies with per-level CMA-ES"
+)]
 struct Cli {
     #[command(subcommand)]
     command: Command,
@@ -60,14 +65,28 @@ enum Command {
         /// Seed of the evaluation episodes.
         #[arg(long, default_value_t = 12345)]
         seed: u64,
+        /// Also write the first evaluation episode step by step to this file
+        /// (JSON lines: a header, then qpos, actions, rewards and goals per step).
+        #[arg(long, value_name = "FILE")]
+        trajectory: Option<PathBuf>,
     },
-    /// Run a benchmark suite (clustering, cmaes) and write JSON lines.
+    /// Start a run as separate trainer, policy and simulator processes over shared memory.
+    Launch(fgrl_runtime::cli::LaunchArgs),
+    /// A simulator process of a launched run.
+    Sim(fgrl_runtime::cli::SimArgs),
+    /// The policy process of a launched run.
+    Policy(fgrl_runtime::cli::PolicyArgs),
+    /// The trainer process of a launched run.
+    Trainer(fgrl_runtime::cli::TrainerArgs),
+    /// Run a benchmark suite (clustering, cmaes, mujoco) and write JSON lines.
     Bench {
         /// Suite name.
         suite: String,
-        /// Run config the suite measures.
-        #[arg(long, default_value = "configs/clustering/fgnn.toml")]
-        config: PathBuf,
+        /// Run config the suite measures (default: configs/clustering/fgnn.toml;
+        /// for mujoco the folder `configs`, i.e. its walker, humanoid, cheetah
+        /// and hopper configs).
+        #[arg(long)]
+        config: Option<PathBuf>,
         /// Generations timed for the per-stage split.
         #[arg(long, default_value_t = 10)]
         generations: u64,
@@ -111,12 +130,35 @@ fn install_ctrl_c() -> Result<Arc<AtomicBool>> {
 
 fn real_main() -> Result<()> {
     let cli = Cli::parse();
-    match cli.command {
-        Command::Train { config, mut set, seed, out, quiet } => {
+    let code = match cli.command {
+        Command::Launch(a) => fgrl_runtime::cli::launch_cmd(a)?,
+        Command::Sim(a) => fgrl_runtime::cli::sim(a)?,
+        Command::Policy(a) => fgrl_runtime::cli::policy(a)?,
+        Command::Trainer(a) => fgrl_runtime::cli::trainer(a)?,
+        other => return run_command(other),
+    };
+    std::process::exit(code);
+}
+
+fn run_command(command: Command) -> Result<()> {
+    match command {
+        Command::Launch(_) | Command::Sim(_) | Command::Policy(_) | Command::Trainer(_) => {
+            unreachable!("handled in real_main")
+        }
+        Command::Train {
+            config,
+            mut set,
+            seed,
+            out,
+            quiet,
+        } => {
             if let Some(s) = seed {
                 set.push(format!("run.seed={s}"));
             }
             let cfg = RunConfig::load(&config, &set)?;
+            for note in cfg.notes() {
+                eprintln!("fgrl: note: {note}");
+            }
             let dir = out.unwrap_or_else(|| default_run_dir(&cfg));
             let stop = install_ctrl_c()?;
             let mut exp = Experiment::create(cfg, &dir)?;
@@ -128,7 +170,11 @@ fn real_main() -> Result<()> {
             );
             drive(&mut exp, &stop, quiet)
         }
-        Command::Resume { run_dir, generations, quiet } => {
+        Command::Resume {
+            run_dir,
+            generations,
+            quiet,
+        } => {
             let stop = install_ctrl_c()?;
             let mut exp = Experiment::resume(&run_dir, generations)?;
             eprintln!(
@@ -139,26 +185,64 @@ fn real_main() -> Result<()> {
             );
             drive(&mut exp, &stop, quiet)
         }
-        Command::Eval { run_dir, episodes, seed } => {
+        Command::Eval {
+            run_dir,
+            episodes,
+            seed,
+            trajectory,
+        } => {
             let (best, s) = eval_run(&run_dir, episodes, seed)?;
             println!("run: {}", run_dir.display());
             println!("best parameters: generation {}", best.generation);
             println!("episodes: {}", s.episodes);
             let r: Vec<String> = s.returns.iter().map(|v| format!("{v:.4}")).collect();
-            println!("return per level: [{}] (top level: {:.4})", r.join(", "), s.returns.last().unwrap_or(&f64::NAN));
+            println!(
+                "return per level: [{}] (top level: {:.4})",
+                r.join(", "),
+                s.returns.last().unwrap_or(&f64::NAN)
+            );
             if s.success.is_finite() {
                 println!("success rate: {:.1}%", 100.0 * s.success);
             }
             if s.nmi_median.is_finite() {
                 println!("NMI: median {:.4}, mean {:.4}", s.nmi_median, s.nmi_mean);
             }
+            if let Some(path) = trajectory {
+                let t = write_trajectory(&run_dir, seed, &path)?;
+                println!(
+                    "trajectory: {} steps written to {} (top-level return {:.4})",
+                    t.steps,
+                    t.path.display(),
+                    t.returns.last().unwrap_or(&f64::NAN)
+                );
+            }
             Ok(())
         }
-        Command::Bench { suite, config, generations, seconds, full_max_dim, out } => {
+        Command::Bench {
+            suite,
+            config,
+            generations,
+            seconds,
+            full_max_dim,
+            out,
+        } => {
             let out = out.unwrap_or_else(|| PathBuf::from(format!("runs/bench/{suite}.jsonl")));
+            let config = config.unwrap_or_else(|| {
+                PathBuf::from(if suite == "mujoco" {
+                    "configs"
+                } else {
+                    "configs/clustering/fgnn.toml"
+                })
+            });
             run_suite(
                 &suite,
-                &ClusteringBench { config: &config, generations, seconds, full_max_dim, out: &out },
+                &ClusteringBench {
+                    config: &config,
+                    generations,
+                    seconds,
+                    full_max_dim,
+                    out: &out,
+                },
             )
         }
     }
@@ -172,9 +256,16 @@ fn default_run_dir(cfg: &RunConfig) -> PathBuf {
 }
 
 fn describe(r: &GenerationRecord) -> String {
-    let mut s = format!("eval return {:.3}", r.eval_return.last().copied().unwrap_or(f64::NAN));
+    let mut s = format!(
+        "eval return {:.3}",
+        r.eval_return.last().copied().unwrap_or(f64::NAN)
+    );
     if r.eval_success.is_finite() {
-        s += &format!(" | success {:.0}% (last 20: {:.0}%)", 100.0 * r.eval_success, 100.0 * r.success_running20);
+        s += &format!(
+            " | success {:.0}% (last 20: {:.0}%)",
+            100.0 * r.eval_success,
+            100.0 * r.success_running20
+        );
     }
     if r.eval_nmi_median.is_finite() {
         s += &format!(" | NMI {:.2}", r.eval_nmi_median);
@@ -213,7 +304,10 @@ fn drive(exp: &mut Experiment, stop: &AtomicBool, quiet: bool) -> Result<()> {
         eprintln!("fgrl: done; run folder {dir} (evaluate with `fgrl eval {dir}`)");
         Ok(())
     } else {
-        eprintln!("fgrl: interrupted at generation {}; continue with `fgrl resume {dir}`", exp.generation());
+        eprintln!(
+            "fgrl: interrupted at generation {}; continue with `fgrl resume {dir}`",
+            exp.generation()
+        );
         std::process::exit(130);
     }
 }

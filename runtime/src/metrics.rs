@@ -62,7 +62,12 @@ pub fn header(levels: usize) -> String {
         h.push(format!("eval_return_l{l}"));
         h.push(format!("sigma_l{l}"));
     }
-    for c in ["eval_success", "eval_nmi_median", "success_running20", "total_env_steps"] {
+    for c in [
+        "eval_success",
+        "eval_nmi_median",
+        "success_running20",
+        "total_env_steps",
+    ] {
         h.push(c.into());
     }
     h.join(",")

@@ -3,7 +3,9 @@
 
 use fgrl_policy::{Hierarchy, LevelReturns, Policy, PolicyState, RewardConfig};
 use fgrl_sim::clustering::ClusteringEnv;
-use fgrl_sim::{Env, EnvSpec, EpisodeStats};
+#[cfg(feature = "mujoco")]
+use fgrl_sim::mujoco::ModularMujocoEnv;
+use fgrl_sim::{Env, EnvSpec, EpisodeStats, StepOutcome};
 
 use crate::config::{EnvConfig, HierarchyConfig, RunConfig};
 
@@ -29,6 +31,9 @@ pub enum SetupError {
 pub enum EnvPrototype {
     /// Graph clustering.
     Clustering(ClusteringEnv),
+    /// A modular MuJoCo agent (clones share the loaded model).
+    #[cfg(feature = "mujoco")]
+    Mujoco(ModularMujocoEnv),
 }
 
 impl EnvPrototype {
@@ -36,23 +41,30 @@ impl EnvPrototype {
     pub fn new(config: &EnvConfig) -> Result<Self, SetupError> {
         Ok(match config {
             EnvConfig::Clustering(c) => EnvPrototype::Clustering(ClusteringEnv::new(c)?),
+            #[cfg(feature = "mujoco")]
+            EnvConfig::Mujoco(c) => EnvPrototype::Mujoco(ModularMujocoEnv::new(c)?),
         })
     }
     /// A fresh environment slot.
     pub fn instantiate(&self) -> Box<dyn Env> {
         match self {
             EnvPrototype::Clustering(e) => Box::new(e.clone()),
+            #[cfg(feature = "mujoco")]
+            EnvPrototype::Mujoco(e) => Box::new(e.clone()),
         }
     }
     /// The static description.
     pub fn spec(&self) -> &EnvSpec {
         match self {
             EnvPrototype::Clustering(e) => e.spec(),
+            #[cfg(feature = "mujoco")]
+            EnvPrototype::Mujoco(e) => e.spec(),
         }
     }
 }
 
-/// Builds the hierarchy the config asks for over the environment's agent graph.
+/// Builds the hierarchy the config asks for over the environment's agent graph
+/// (`None` for flat models, which do not use one).
 pub fn build_hierarchy(
     config: &RunConfig,
     env: &EnvPrototype,
@@ -61,10 +73,19 @@ pub fn build_hierarchy(
     let names = &spec.graph.node_names;
     let edges = &spec.graph.edges;
     let periods = config.model.goal_periods.clone().unwrap_or_default();
+    if !config.model.kind.is_feudal() {
+        return Ok(None);
+    }
     Ok(match &config.hierarchy {
         HierarchyConfig::None => None,
         HierarchyConfig::Communities => {
-            let EnvPrototype::Clustering(c) = env;
+            #[allow(irrefutable_let_patterns)]
+            let EnvPrototype::Clustering(c) = env
+            else {
+                return Err(SetupError::Config(
+                    "hierarchy.kind = \"communities\" needs the clustering environment".into(),
+                ));
+            };
             let p = [
                 periods.first().copied().unwrap_or(1),
                 periods.get(1).copied().unwrap_or(1),
@@ -89,6 +110,24 @@ pub struct EpisodeResult {
     pub steps: u64,
     /// Task figures (success, NMI).
     pub stats: EpisodeStats,
+}
+
+/// What [`Slot::run_episode_observed`] shows after the reset and after each step.
+pub struct StepView<'a> {
+    /// Index of the step just taken; `None` right after the reset.
+    pub step: Option<u64>,
+    /// The environment, in the state after the step.
+    pub env: &'a dyn Env,
+    /// The observation batch after the step.
+    pub obs: &'a [f32],
+    /// The policy state; its goals are those the step's actions were chosen with.
+    pub policy: &'a PolicyState,
+    /// The action batch of the step (stale after the reset).
+    pub actions: &'a [f32],
+    /// Reward and flags of the step (default after the reset).
+    pub outcome: StepOutcome,
+    /// Intrinsic reward of each level below the top for the step (zeros for flat models).
+    pub r_int: &'a [f32],
 }
 
 /// Reusable buffers of one slot.
@@ -124,18 +163,56 @@ impl Slot {
         reward: &RewardConfig,
         seed: u64,
     ) -> EpisodeResult {
+        self.run_episode_observed(policy, params, reward, seed, |_| {})
+    }
+
+    /// [`Slot::run_episode`], showing `observe` the state after the reset and
+    /// after every step (for trajectories; a no-op closure costs nothing).
+    pub fn run_episode_observed(
+        &mut self,
+        policy: &Policy,
+        params: &[&[f32]],
+        reward: &RewardConfig,
+        seed: u64,
+        mut observe: impl FnMut(&StepView),
+    ) -> EpisodeResult {
         self.returns.clear();
+        self.r_int.fill(0.0);
         policy.reset(&mut self.state);
         self.env.reset(seed, &mut self.obs);
+        observe(&StepView {
+            step: None,
+            env: &*self.env,
+            obs: &self.obs,
+            policy: &self.state,
+            actions: &self.actions,
+            outcome: StepOutcome::default(),
+            r_int: &self.r_int,
+        });
         let feudal = policy.is_feudal() && reward.intrinsic;
         loop {
             policy.act(params, &self.obs, &mut self.state, &mut self.actions);
             let out = self.env.step(&self.actions, &mut self.obs);
             if feudal {
-                policy.intrinsic(params, reward.kind, &self.obs, &mut self.state, &mut self.r_int);
+                policy.intrinsic(
+                    params,
+                    reward.kind,
+                    &self.obs,
+                    &mut self.state,
+                    &mut self.r_int,
+                );
             }
             self.returns
                 .add_step(reward, out.reward, &self.r_int, out.terminated);
+            observe(&StepView {
+                step: Some(self.returns.steps - 1),
+                env: &*self.env,
+                obs: &self.obs,
+                policy: &self.state,
+                actions: &self.actions,
+                outcome: out,
+                r_int: &self.r_int,
+            });
             if out.done() {
                 break;
             }
@@ -160,4 +237,15 @@ pub fn mix_seed(parts: &[u64]) -> u64 {
         h = z ^ (z >> 31);
     }
     h
+}
+
+/// Seed of training episode `episode` of candidate `who` (0 for every candidate
+/// under common random numbers) in generation `generation`.
+pub fn train_episode_seed(run_seed: u64, generation: u64, who: u64, episode: u64) -> u64 {
+    mix_seed(&[run_seed, generation, 1, who, episode])
+}
+
+/// Seed of evaluation episode `episode` of the means after generation `generation`.
+pub fn eval_episode_seed(run_seed: u64, generation: u64, episode: u64) -> u64 {
+    mix_seed(&[run_seed, generation, 2, episode])
 }

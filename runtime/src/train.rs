@@ -22,7 +22,10 @@ use fgrl_trainer::{
 
 use crate::config::RunConfig;
 use crate::metrics::{GenerationRecord, MetricsCsv};
-use crate::rollout::{build_hierarchy, mix_seed, EnvPrototype, EpisodeResult, SetupError, Slot};
+use crate::rollout::{
+    build_hierarchy, eval_episode_seed, mix_seed, train_episode_seed, EnvPrototype, EpisodeResult,
+    SetupError, Slot,
+};
 
 /// Errors of a training run.
 #[derive(Debug, thiserror::Error)]
@@ -42,6 +45,12 @@ pub enum TrainError {
     /// Run-folder IO failed.
     #[error("{path}: {message}")]
     RunDir { path: String, message: String },
+    /// The episode runner stopped on a termination signal.
+    #[error("stopped by a signal")]
+    Interrupted,
+    /// The episode runner (another process) failed.
+    #[error("episode runner: {0}")]
+    Runner(String),
 }
 
 fn run_dir_err(path: &Path, e: impl std::fmt::Display) -> TrainError {
@@ -119,6 +128,43 @@ pub struct Experiment {
     checkpointer: FileCheckpointer,
     metrics: MetricsCsv,
     pool: rayon::ThreadPool,
+    runner: Option<Box<dyn EpisodeRunner>>,
+}
+
+/// What a batch of episodes is for.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum BatchPhase {
+    /// The candidates' training episodes.
+    Train,
+    /// The evaluation of the means.
+    Eval,
+}
+
+/// A batch of episodes of one generation: job `j` runs parameter set
+/// `j / episodes_per_set`, episode `j % episodes_per_set`, with the seed
+/// [`train_episode_seed`] (training) or [`eval_episode_seed`] (evaluation).
+pub struct EpisodeBatch<'a> {
+    /// Generation index.
+    pub generation: u64,
+    /// Training or evaluation.
+    pub phase: BatchPhase,
+    /// `param_sets[set][level]`.
+    pub param_sets: &'a [Vec<Vec<f32>>],
+    /// Episodes per set.
+    pub episodes_per_set: usize,
+    /// The run's master seed.
+    pub run_seed: u64,
+    /// All sets share episode seeds.
+    pub common_seeds: bool,
+}
+
+/// Runs episode batches somewhere else (the multi-process runtime); the
+/// in-process default is the rayon pool of the [`Experiment`].
+pub trait EpisodeRunner {
+    /// Runs every job of the batch; results in job order.
+    fn run(&mut self, batch: &EpisodeBatch) -> Result<Vec<EpisodeResult>, TrainError>;
+    /// The run is over (finished, interrupted or failed): release the workers.
+    fn finish(&mut self) {}
 }
 
 /// Builds the environment prototype and the policy for a config.
@@ -166,6 +212,7 @@ impl Experiment {
             progress: RunProgress::default(),
             metrics,
             pool,
+            runner: None,
         };
         exp.save_checkpoint()?;
         exp.write_status("running")?;
@@ -205,6 +252,7 @@ impl Experiment {
             progress: ck.progress,
             metrics,
             pool,
+            runner: None,
         };
         exp.write_status("running")?;
         Ok(exp)
@@ -229,6 +277,22 @@ impl Experiment {
     /// Progress counters.
     pub fn progress(&self) -> &RunProgress {
         &self.progress
+    }
+
+    /// Runs the episodes through `runner` instead of the in-process pool.
+    pub fn set_runner(&mut self, runner: Box<dyn EpisodeRunner>) {
+        self.runner = Some(runner);
+    }
+
+    /// Takes the runner set by [`Experiment::set_runner`] back.
+    pub fn take_runner(&mut self) -> Option<Box<dyn EpisodeRunner>> {
+        self.runner.take()
+    }
+
+    /// Records that the run stopped in the middle of a generation: the last
+    /// checkpoint stays as it is (resume repeats the unfinished generation).
+    pub fn mark_interrupted(&self) -> Result<(), TrainError> {
+        self.write_status("interrupted")
     }
 
     /// Trains until the target generation or until `stop` is raised (checked
@@ -260,7 +324,17 @@ impl Experiment {
         let t_ask = t0.elapsed().as_secs_f64();
 
         let t1 = Instant::now();
-        let results = self.run_candidates(&generation);
+        let results = match self.runner.as_mut() {
+            Some(r) => r.run(&EpisodeBatch {
+                generation: generation.index,
+                phase: BatchPhase::Train,
+                param_sets: &generation.candidates,
+                episodes_per_set: self.config.run.episodes_per_candidate,
+                run_seed: self.config.run.seed,
+                common_seeds: self.config.run.common_seeds,
+            })?,
+            None => self.run_candidates(&generation),
+        };
         let t_episodes = t1.elapsed().as_secs_f64();
         let epc = self.config.run.episodes_per_candidate;
         let levels = self.policy.num_levels();
@@ -269,8 +343,8 @@ impl Experiment {
         let mut train_steps = 0;
         for (j, r) in results.iter().enumerate() {
             let k = j / epc;
-            for l in 0..levels {
-                returns[k][l] += r.returns[l] / epc as f64;
+            for (acc, v) in returns[k].iter_mut().zip(&r.returns) {
+                *acc += v / epc as f64;
             }
             train_steps += r.steps;
         }
@@ -289,9 +363,22 @@ impl Experiment {
 
         let t3 = Instant::now();
         let means = self.trainer.means();
-        let eval = if self.config.run.eval_episodes > 0 {
+        let eval = if let (true, Some(runner)) =
+            (self.config.run.eval_episodes > 0, self.runner.as_mut())
+        {
+            let sets = [means.clone()];
+            let batch = EpisodeBatch {
+                generation: generation.index,
+                phase: BatchPhase::Eval,
+                param_sets: &sets,
+                episodes_per_set: self.config.run.eval_episodes,
+                run_seed: self.config.run.seed,
+                common_seeds: self.config.run.common_seeds,
+            };
+            Some(summarize(&runner.run(&batch)?))
+        } else if self.config.run.eval_episodes > 0 {
             let seeds: Vec<u64> = (0..self.config.run.eval_episodes as u64)
-                .map(|i| mix_seed(&[self.config.run.seed, generation.index, 2, i]))
+                .map(|i| eval_episode_seed(self.config.run.seed, generation.index, i))
                 .collect();
             Some(evaluate(
                 &self.pool,
@@ -360,7 +447,11 @@ impl Experiment {
         self.metrics
             .append(&rec)
             .map_err(|e| run_dir_err(&self.run_dir.join(files::METRICS), e))?;
-        if self.trainer.generation() % self.config.run.checkpoint_every == 0 {
+        if self
+            .trainer
+            .generation()
+            .is_multiple_of(self.config.run.checkpoint_every)
+        {
             self.save_checkpoint()?;
         }
         Ok(rec)
@@ -378,7 +469,8 @@ impl Experiment {
                     |slot, j| {
                         let (k, e) = (j / epc, j % epc);
                         let who = if cfg.run.common_seeds { 0 } else { k as u64 };
-                        let seed = mix_seed(&[cfg.run.seed, generation.index, 1, who, e as u64]);
+                        let seed =
+                            train_episode_seed(cfg.run.seed, generation.index, who, e as u64);
                         let params: Vec<&[f32]> = generation.candidates[k]
                             .iter()
                             .map(|p| p.as_slice())

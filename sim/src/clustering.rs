@@ -936,4 +936,9 @@ impl Env for ClusteringEnv {
             nmi: Some(nmi(&self.labels, &self.shared.graph.communities) as f32),
         }
     }
+
+    /// The current labels (the whole state of the task), for trajectories.
+    fn physics_state(&self) -> Option<Vec<f64>> {
+        Some(self.labels.iter().map(|&l| l as f64).collect())
+    }
 }

@@ -139,6 +139,11 @@ pub trait Env: Send {
     fn step(&mut self, actions: &[f32], obs: &mut [f32]) -> StepOutcome;
     /// Figures of the current (usually just finished) episode.
     fn episode_stats(&self) -> EpisodeStats;
+    /// The simulator state for analysis and replay (MuJoCo: `qpos`), if the
+    /// environment has one beyond its observations; `None` by default.
+    fn physics_state(&self) -> Option<Vec<f64>> {
+        None
+    }
 }
 
 /// Errors of environment construction.

@@ -163,6 +163,12 @@ impl Agent {
         }
     }
 
+    /// Whether the state `(qpos, qvel)` ends an episode by this agent's rule
+    /// (what [`ModularMujocoEnv`](super::ModularMujocoEnv) checks after a step).
+    pub fn is_terminal_state(self, qpos: &[f64], qvel: &[f64]) -> bool {
+        self.termination().terminated(qpos, qvel)
+    }
+
     pub(crate) fn termination(self) -> Termination {
         match self {
             Agent::Walker7 => Termination::HeightAngle { lo: 0.8, hi: 2.0 },

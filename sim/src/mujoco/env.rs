@@ -478,4 +478,9 @@ impl Env for ModularMujocoEnv {
     fn episode_stats(&self) -> EpisodeStats {
         EpisodeStats::default()
     }
+
+    /// `qpos` (root x, z, angle, then the hinge angles in joint order).
+    fn physics_state(&self) -> Option<Vec<f64>> {
+        Some(self.data.qpos().to_vec())
+    }
 }

@@ -1,0 +1,233 @@
+//! Command-line glue of `fgrl launch`, `fgrl sim`, `fgrl policy` and
+//! `fgrl trainer` (the subcommands are declared in `main.rs` with these
+//! argument structs).
+
+use std::path::PathBuf;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::Arc;
+
+use anyhow::{Context, Result};
+use indicatif::{ProgressBar, ProgressStyle};
+
+use crate::config::RunConfig;
+use crate::launch::{launch, LaunchPlan};
+use crate::metrics::GenerationRecord;
+use crate::roles::{run_policy, run_sim, run_trainer, TrainerStart};
+use crate::train::files;
+
+/// `fgrl launch`.
+#[derive(clap::Args, Debug)]
+pub struct LaunchArgs {
+    /// Run config (TOML) with a [processes] table.
+    #[arg(required_unless_present = "resume")]
+    pub config: Option<PathBuf>,
+    /// Override a config value, e.g. `--set processes.sim.count=2` (repeatable).
+    #[arg(long = "set", value_name = "KEY=VALUE")]
+    pub set: Vec<String>,
+    /// Master seed (same as `--set run.seed=N`).
+    #[arg(long)]
+    pub seed: Option<u64>,
+    /// Run folder (default: runs/<name>-s<seed>-<time>).
+    #[arg(long)]
+    pub out: Option<PathBuf>,
+    /// Continue the run in this folder instead of starting one.
+    #[arg(long, conflicts_with_all = ["config", "out"])]
+    pub resume: Option<PathBuf>,
+    /// New generation target (with --resume).
+    #[arg(long, requires = "resume")]
+    pub generations: Option<u64>,
+    /// Run id naming the shared-memory resources (default: from name, pid and time).
+    #[arg(long)]
+    pub run_id: Option<String>,
+    /// No progress bar; one line per generation.
+    #[arg(long)]
+    pub quiet: bool,
+}
+
+/// `fgrl sim`.
+#[derive(clap::Args, Debug)]
+pub struct SimArgs {
+    /// Run id (the same for every process of a run).
+    #[arg(long)]
+    pub run_id: String,
+    /// Run config.
+    #[arg(long)]
+    pub config: PathBuf,
+    /// Config overrides.
+    #[arg(long = "set", value_name = "KEY=VALUE")]
+    pub set: Vec<String>,
+    /// Which simulator this is (0-based, below processes.sim.count).
+    #[arg(long, default_value_t = 0)]
+    pub index: usize,
+}
+
+/// `fgrl policy`.
+#[derive(clap::Args, Debug)]
+pub struct PolicyArgs {
+    /// Run id.
+    #[arg(long)]
+    pub run_id: String,
+    /// Run config.
+    #[arg(long)]
+    pub config: PathBuf,
+    /// Config overrides.
+    #[arg(long = "set", value_name = "KEY=VALUE")]
+    pub set: Vec<String>,
+}
+
+/// `fgrl trainer`.
+#[derive(clap::Args, Debug)]
+pub struct TrainerArgs {
+    /// Run id.
+    #[arg(long)]
+    pub run_id: String,
+    /// Run config (for a new run).
+    #[arg(long, required_unless_present = "resume")]
+    pub config: Option<PathBuf>,
+    /// Config overrides.
+    #[arg(long = "set", value_name = "KEY=VALUE")]
+    pub set: Vec<String>,
+    /// Run folder of a new run.
+    #[arg(long, required_unless_present = "resume")]
+    pub out: Option<PathBuf>,
+    /// Continue the run in this folder.
+    #[arg(long, conflicts_with_all = ["config", "out"])]
+    pub resume: Option<PathBuf>,
+    /// New generation target (with --resume).
+    #[arg(long)]
+    pub generations: Option<u64>,
+    /// No progress bar.
+    #[arg(long)]
+    pub quiet: bool,
+}
+
+fn stopped(e: &crate::roles::RoleError) -> bool {
+    e.is_stop()
+}
+
+/// `fgrl sim`: exit code.
+pub fn sim(a: SimArgs) -> Result<i32> {
+    let cfg = RunConfig::load(&a.config, &a.set)?;
+    match run_sim(&a.run_id, &cfg, a.index) {
+        Ok(()) => Ok(0),
+        Err(e) if stopped(&e) => Ok(130),
+        Err(e) => Err(e).with_context(|| format!("simulator {}", a.index)),
+    }
+}
+
+/// `fgrl policy`: exit code.
+pub fn policy(a: PolicyArgs) -> Result<i32> {
+    let cfg = RunConfig::load(&a.config, &a.set)?;
+    match run_policy(&a.run_id, &cfg) {
+        Ok(()) => Ok(0),
+        Err(e) if stopped(&e) => Ok(130),
+        Err(e) => Err(e).context("policy"),
+    }
+}
+
+fn describe(r: &GenerationRecord) -> String {
+    let mut s = format!(
+        "eval return {:.3}",
+        r.eval_return.last().copied().unwrap_or(f64::NAN)
+    );
+    if r.eval_success.is_finite() {
+        s += &format!(" | success {:.0}%", 100.0 * r.eval_success);
+    }
+    if r.eval_nmi_median.is_finite() {
+        s += &format!(" | NMI {:.2}", r.eval_nmi_median);
+    }
+    s + &format!(" | {:.2}s/gen", r.wall_seconds)
+}
+
+/// `fgrl trainer`: exit code (0 finished, 130 interrupted).
+pub fn trainer(a: TrainerArgs) -> Result<i32> {
+    let start = match (&a.resume, &a.config, &a.out) {
+        (Some(dir), _, _) => TrainerStart::Resume {
+            dir: dir.clone(),
+            generations: a.generations,
+        },
+        (None, Some(c), Some(out)) => TrainerStart::New {
+            config: Box::new(RunConfig::load(c, &a.set)?),
+            dir: out.clone(),
+        },
+        _ => anyhow::bail!("fgrl trainer needs --config and --out, or --resume"),
+    };
+    let bar = if a.quiet {
+        ProgressBar::hidden()
+    } else {
+        let b = ProgressBar::new(0);
+        b.set_style(
+            ProgressStyle::with_template(
+                "{spinner} gen {pos}/{len} [{bar:30}] {elapsed_precise} ETA {eta} {msg}",
+            )
+            .expect("valid template")
+            .progress_chars("=> "),
+        );
+        b
+    };
+    let lines = bar.is_hidden();
+    let finished = run_trainer(&a.run_id, start, |r, target| {
+        bar.set_length(target);
+        bar.set_position(r.generation + 1);
+        bar.set_message(describe(r));
+        if lines {
+            eprintln!("gen {}/{}: {}", r.generation + 1, target, describe(r));
+        }
+    });
+    bar.finish();
+    match finished {
+        Ok(true) => Ok(0),
+        Ok(false) => Ok(130),
+        Err(e) => Err(e).context("trainer"),
+    }
+}
+
+/// `fgrl launch`: exit code (0 finished, 130 interrupted).
+pub fn launch_cmd(a: LaunchArgs) -> Result<i32> {
+    let mut set = a.set;
+    if let Some(s) = a.seed {
+        set.push(format!("run.seed={s}"));
+    }
+    let (config_path, run_dir, resume) = match (&a.resume, &a.config) {
+        (Some(dir), _) => (dir.join(files::CONFIG), dir.clone(), true),
+        (None, Some(c)) => (c.clone(), PathBuf::new(), false),
+        (None, None) => anyhow::bail!("fgrl launch needs CONFIG or --resume RUN_DIR"),
+    };
+    if resume && !set.is_empty() {
+        anyhow::bail!(
+            "--set and --seed do not apply to --resume (the run folder keeps its config)"
+        );
+    }
+    let (mut plan, cfg) = LaunchPlan::new(&config_path, &set, run_dir, resume, a.run_id)?;
+    if !resume {
+        plan.run_dir = a.out.unwrap_or_else(|| {
+            let secs = std::time::SystemTime::now()
+                .duration_since(std::time::UNIX_EPOCH)
+                .map_or(0, |d| d.as_secs());
+            PathBuf::from("runs").join(format!("{}-s{}-{}", cfg.run.name, cfg.run.seed, secs))
+        });
+    }
+    plan.generations = a.generations;
+    plan.quiet = a.quiet;
+    let g = &plan.graph;
+    eprintln!(
+        "fgrl launch: run {} in {}: {} simulator process(es) × {} slots, policy with {} thread(s), trainer",
+        plan.run_id,
+        plan.run_dir.display(),
+        g.simulators,
+        g.slots,
+        g.policy_threads
+    );
+    let stop = Arc::new(AtomicBool::new(false));
+    let s = stop.clone();
+    ctrlc::set_handler(move || s.store(true, Ordering::SeqCst))
+        .context("installing the Ctrl-C handler")?;
+    let dir = plan.run_dir.display().to_string();
+    if launch(&plan, stop)? {
+        eprintln!("fgrl launch: done; run folder {dir}");
+        Ok(0)
+    } else {
+        eprintln!("fgrl launch: interrupted; continue with `fgrl launch --resume {dir}`");
+        Ok(130)
+    }
+}

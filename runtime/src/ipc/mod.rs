@@ -1,0 +1,424 @@
+//! The shared-memory data plane of the multi-process runtime (iceoryx2 0.10).
+//!
+//! * [`protocol`]: the payload types, the wire protocol.
+//! * [`graph`]: the `[processes]` table of a run config.
+//! * [`RunNode`]: one process's iceoryx2 node inside one run. Every run has
+//!   its own iceoryx2 prefix (`fgrl_<run id>_`) *and* its own service names
+//!   (`fgrl/<run id>/<channel>`), so two runs on one machine never see each
+//!   other, and the dead-node cleanup done at start only touches this run's
+//!   leftovers.
+//! * [`Sender`] / [`Receiver`]: a publish-subscribe service paired with an
+//!   event service of the same name. Publishing alone wakes nobody; a send
+//!   publishes one sample and then notifies, a receiver blocks in a
+//!   [`WaitSet`] on the event's listener (never spinning).
+//! * [`Waiter`]: a WaitSet over a process's listeners with a liveness tick;
+//!   SIGINT and SIGTERM end a blocked wait with [`IpcError::Stopped`].
+
+pub mod graph;
+pub mod protocol;
+
+use std::fmt::Debug;
+use std::time::{Duration, Instant};
+
+use iceoryx2::port::listener::Listener;
+use iceoryx2::port::notifier::Notifier;
+use iceoryx2::port::publisher::Publisher;
+use iceoryx2::port::subscriber::Subscriber;
+use iceoryx2::prelude::*;
+use iceoryx2::sample::Sample;
+use iceoryx2::service::port_factory::event::PortFactory as EventFactory;
+use iceoryx2::service::port_factory::publish_subscribe::PortFactory as PubSubFactory;
+use iceoryx2::waitset::WaitSetRunResult;
+
+/// The iceoryx2 service flavour: inter-process, shared memory.
+pub type Svc = ipc::Service;
+
+/// How long a blocked wait sleeps at most before it checks that its peers are alive.
+pub const LIVENESS_TICK: Duration = Duration::from_millis(500);
+
+/// Errors of the data plane.
+#[derive(Debug, thiserror::Error)]
+pub enum IpcError {
+    /// The run id cannot name services.
+    #[error("run id {0:?}: use 1 to 48 characters of A-Z, a-z, 0-9, `_` and `-`")]
+    BadRunId(String),
+    /// iceoryx2 refused an operation.
+    #[error("iceoryx2: {0}")]
+    Iceoryx(String),
+    /// A peer sent something this process cannot use.
+    #[error("protocol: {0}")]
+    Protocol(String),
+    /// SIGINT or SIGTERM arrived.
+    #[error("stopped by a signal")]
+    Stopped,
+    /// A peer process went away.
+    #[error("peer gone: {0}")]
+    PeerGone(String),
+    /// A peer did not show up in time.
+    #[error("timed out after {secs:.0} s waiting for {what}")]
+    Timeout {
+        /// What was waited for.
+        what: String,
+        /// Seconds waited.
+        secs: f64,
+    },
+}
+
+fn ice(what: &str, e: impl Debug) -> IpcError {
+    IpcError::Iceoryx(format!("{what}: {e:?}"))
+}
+
+/// Checks that a run id can be part of file and service names.
+pub fn check_run_id(id: &str) -> Result<(), IpcError> {
+    let ok = !id.is_empty()
+        && id.len() <= 48
+        && id
+            .bytes()
+            .all(|b| b.is_ascii_alphanumeric() || b == b'_' || b == b'-');
+    if ok {
+        Ok(())
+    } else {
+        Err(IpcError::BadRunId(id.to_string()))
+    }
+}
+
+/// The iceoryx2 config of a run: the global one with the run's own prefix.
+pub fn run_config(run_id: &str) -> Result<Config, IpcError> {
+    check_run_id(run_id)?;
+    // Quiet: iceoryx2 would note on stderr that it runs without a config file.
+    iceoryx2::prelude::set_log_level(LogLevel::Error);
+    let mut config = Config::global_config().clone();
+    config.global.prefix =
+        FileName::new(format!("fgrl_{run_id}_").as_bytes()).map_err(|e| ice("prefix", e))?;
+    Ok(config)
+}
+
+/// Removes the resources of this run's dead nodes (processes killed before
+/// they could clean up); returns how many nodes were removed.
+pub fn cleanup_dead_nodes(run_id: &str) -> Result<usize, IpcError> {
+    let config = run_config(run_id)?;
+    let mut removed = 0;
+    Node::<Svc>::list(&config, |state| {
+        if let NodeState::Dead(view) = state {
+            if view.try_remove_stale_resources().is_ok() {
+                removed += 1;
+            }
+        }
+        CallbackProgression::Continue
+    })
+    .map_err(|e| ice("listing nodes", e))?;
+    Ok(removed)
+}
+
+/// Number of live nodes of a run (for tests and diagnostics).
+pub fn count_nodes(run_id: &str) -> Result<(usize, usize), IpcError> {
+    let config = run_config(run_id)?;
+    let (mut alive, mut dead) = (0, 0);
+    Node::<Svc>::list(&config, |state| {
+        match state {
+            NodeState::Alive(_) => alive += 1,
+            NodeState::Dead(_) => dead += 1,
+            _ => {}
+        }
+        CallbackProgression::Continue
+    })
+    .map_err(|e| ice("listing nodes", e))?;
+    Ok((alive, dead))
+}
+
+/// The publish-subscribe service of a channel and its paired event service.
+type ServicePair<T, H> = (PubSubFactory<Svc, [T], H>, EventFactory<Svc>);
+
+/// One process's node in one run.
+pub struct RunNode {
+    node: Node<Svc>,
+    run_id: String,
+}
+
+/// Element types of payload slices.
+pub trait Element: Debug + ZeroCopySend + Copy + Default + 'static {}
+impl<T: Debug + ZeroCopySend + Copy + Default + 'static> Element for T {}
+/// User-header types.
+pub trait Header: Debug + ZeroCopySend + Copy + Default + 'static {}
+impl<T: Debug + ZeroCopySend + Copy + Default + 'static> Header for T {}
+
+impl RunNode {
+    /// Cleans this run's dead nodes, then creates a node named `name`.
+    /// SIGINT/SIGTERM are caught by iceoryx2 and end blocked waits.
+    pub fn open(run_id: &str, name: &str) -> Result<Self, IpcError> {
+        let config = run_config(run_id)?;
+        let removed = cleanup_dead_nodes(run_id)?;
+        if removed > 0 {
+            eprintln!(
+                "fgrl {name}: removed the leftovers of {removed} dead process(es) of run {run_id}"
+            );
+        }
+        let node = NodeBuilder::new()
+            .name(&NodeName::new(name).map_err(|e| ice("node name", e))?)
+            .config(&config)
+            .signal_handling_mode(SignalHandlingMode::HandleTerminationRequests)
+            .create::<Svc>()
+            .map_err(|e| ice("creating the node", e))?;
+        Ok(RunNode {
+            node,
+            run_id: run_id.to_string(),
+        })
+    }
+
+    /// The run id.
+    pub fn run_id(&self) -> &str {
+        &self.run_id
+    }
+
+    fn name(&self, channel: &str) -> Result<ServiceName, IpcError> {
+        ServiceName::new(&format!("fgrl/{}/{}", self.run_id, channel))
+            .map_err(|e| ice("service name", e))
+    }
+
+    fn services<T: Element, H: Header>(
+        &self,
+        channel: &str,
+    ) -> Result<ServicePair<T, H>, IpcError> {
+        let name = self.name(channel)?;
+        let pubsub = self
+            .node
+            .service_builder(&name)
+            .publish_subscribe::<[T]>()
+            .user_header::<H>()
+            .max_publishers(1)
+            .max_subscribers(1)
+            .history_size(0)
+            .subscriber_max_buffer_size(4)
+            .subscriber_max_borrowed_samples(2)
+            .open_or_create()
+            .map_err(|e| ice(&format!("service {channel}"), e))?;
+        let event = self
+            .node
+            .service_builder(&name)
+            .event()
+            .max_notifiers(1)
+            .max_listeners(1)
+            .open_or_create()
+            .map_err(|e| ice(&format!("event service {channel}"), e))?;
+        Ok((pubsub, event))
+    }
+
+    /// The sending end of `channel`; `initial_len` sizes the first samples
+    /// (larger ones grow the shared memory).
+    pub fn sender<T: Element, H: Header>(
+        &self,
+        channel: &str,
+        initial_len: usize,
+    ) -> Result<Sender<T, H>, IpcError> {
+        let (pubsub, event) = self.services::<T, H>(channel)?;
+        let publisher = pubsub
+            .publisher_builder()
+            .initial_max_slice_len(initial_len.max(1))
+            .allocation_strategy(AllocationStrategy::PowerOfTwo)
+            .create()
+            .map_err(|e| ice(&format!("publisher {channel}"), e))?;
+        let notifier = event
+            .notifier_builder()
+            .create()
+            .map_err(|e| ice(&format!("notifier {channel}"), e))?;
+        Ok(Sender {
+            pubsub,
+            event,
+            publisher,
+            notifier,
+            channel: channel.to_string(),
+        })
+    }
+
+    /// The receiving end of `channel`.
+    pub fn receiver<T: Element, H: Header>(
+        &self,
+        channel: &str,
+    ) -> Result<Receiver<T, H>, IpcError> {
+        let (pubsub, event) = self.services::<T, H>(channel)?;
+        let subscriber = pubsub
+            .subscriber_builder()
+            .create()
+            .map_err(|e| ice(&format!("subscriber {channel}"), e))?;
+        let listener = event
+            .listener_builder()
+            .create()
+            .map_err(|e| ice(&format!("listener {channel}"), e))?;
+        Ok(Receiver {
+            pubsub,
+            event,
+            subscriber,
+            listener,
+            channel: channel.to_string(),
+            seen_publisher: false,
+        })
+    }
+
+    /// Sleeps up to `d` (returns early on a signal, as [`IpcError::Stopped`]).
+    pub fn sleep(&self, d: Duration) -> Result<(), IpcError> {
+        self.node.wait(d).map_err(|_| IpcError::Stopped)
+    }
+}
+
+/// Publisher + notifier of one channel.
+pub struct Sender<T: Element, H: Header> {
+    pubsub: PubSubFactory<Svc, [T], H>,
+    event: EventFactory<Svc>,
+    publisher: Publisher<Svc, [T], H>,
+    notifier: Notifier<Svc>,
+    channel: String,
+}
+
+impl<T: Element, H: Header> Sender<T, H> {
+    /// The channel name.
+    pub fn channel(&self) -> &str {
+        &self.channel
+    }
+
+    /// True while the receiving end exists.
+    pub fn connected(&self) -> bool {
+        self.pubsub.dynamic_config().number_of_subscribers() > 0
+            && self.event.dynamic_config().number_of_listeners() > 0
+    }
+
+    /// Waits (sleeping in 2 ms steps; only at start-up) until the receiving end
+    /// exists, so that the first sample is not lost.
+    pub fn wait_connected(&self, node: &RunNode, timeout: Duration) -> Result<(), IpcError> {
+        let t0 = Instant::now();
+        while !self.connected() {
+            if t0.elapsed() > timeout {
+                return Err(IpcError::Timeout {
+                    what: format!("the receiver of {}", self.channel),
+                    secs: timeout.as_secs_f64(),
+                });
+            }
+            node.sleep(Duration::from_millis(2))?;
+        }
+        Ok(())
+    }
+
+    /// Loans a sample of `len` elements (zeroed) in shared memory, lets `fill`
+    /// write the payload in place and return the header, publishes and notifies.
+    pub fn send(&self, len: usize, fill: impl FnOnce(&mut [T]) -> H) -> Result<(), IpcError> {
+        let mut sample = self
+            .publisher
+            .loan_slice(len)
+            .map_err(|e| ice(&format!("loan on {}", self.channel), e))?;
+        let header = fill(sample.payload_mut());
+        *sample.user_header_mut() = header;
+        sample
+            .send()
+            .map_err(|e| ice(&format!("send on {}", self.channel), e))?;
+        self.notifier
+            .notify()
+            .map_err(|e| ice(&format!("notify on {}", self.channel), e))?;
+        Ok(())
+    }
+}
+
+/// Subscriber + listener of one channel.
+pub struct Receiver<T: Element, H: Header> {
+    pubsub: PubSubFactory<Svc, [T], H>,
+    #[allow(dead_code)]
+    event: EventFactory<Svc>,
+    subscriber: Subscriber<Svc, [T], H>,
+    listener: Listener<Svc>,
+    channel: String,
+    seen_publisher: bool,
+}
+
+/// A received sample: header and payload slice, in shared memory.
+pub type Received<T, H> = Sample<Svc, [T], H>;
+
+impl<T: Element, H: Header> Receiver<T, H> {
+    /// The channel name.
+    pub fn channel(&self) -> &str {
+        &self.channel
+    }
+
+    /// The listener, to attach to a [`Waiter`].
+    pub fn listener(&self) -> &Listener<Svc> {
+        &self.listener
+    }
+
+    /// Takes the next sample, if any (and consumes pending wake-ups).
+    pub fn try_receive(&self) -> Result<Option<Received<T, H>>, IpcError> {
+        self.listener
+            .try_wait(|_| {})
+            .map_err(|e| ice(&format!("listener {}", self.channel), e))?;
+        self.subscriber
+            .receive()
+            .map_err(|e| ice(&format!("receive on {}", self.channel), e))
+    }
+
+    /// Fails once the sending end, seen before, has gone.
+    pub fn check_alive(&mut self) -> Result<(), IpcError> {
+        let n = self.pubsub.dynamic_config().number_of_publishers();
+        if n > 0 {
+            self.seen_publisher = true;
+        } else if self.seen_publisher {
+            return Err(IpcError::PeerGone(format!(
+                "the sender of {} stopped",
+                self.channel
+            )));
+        }
+        Ok(())
+    }
+}
+
+/// A WaitSet over listeners; [`Waiter::wait`] blocks until an event, the
+/// liveness tick or a signal.
+pub struct Waiter {
+    waitset: WaitSet<Svc>,
+}
+
+/// Why [`Waiter::wait`] returned.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Wake {
+    /// At least one listener has an event.
+    Event,
+    /// The liveness tick passed without one.
+    Tick,
+}
+
+impl Waiter {
+    /// A new WaitSet (signal handling on).
+    pub fn new() -> Result<Self, IpcError> {
+        let waitset = WaitSetBuilder::new()
+            .signal_handling_mode(SignalHandlingMode::HandleTerminationRequests)
+            .create::<Svc>()
+            .map_err(|e| ice("creating a waitset", e))?;
+        Ok(Waiter { waitset })
+    }
+
+    /// Blocks with every listener of `listeners` attached for the duration of
+    /// the call (attachments borrow the listeners, so they are made per wait;
+    /// attaching is a few syscalls, small next to a wake-up).
+    pub fn wait(&self, listeners: &[&Listener<Svc>], tick: Duration) -> Result<Wake, IpcError> {
+        // A sample may already be waiting (its event consumed by try_receive).
+        let guards = listeners
+            .iter()
+            .map(|l| self.waitset.attach_notification(*l))
+            .collect::<Result<Vec<_>, _>>()
+            .map_err(|e| ice("attaching to the waitset", e))?;
+        let mut woke = false;
+        let r = self
+            .waitset
+            .wait_and_process_once_with_timeout(
+                |_| {
+                    woke = true;
+                    CallbackProgression::Continue
+                },
+                tick,
+            )
+            .map_err(|e| ice("waiting", e))?;
+        drop(guards);
+        match r {
+            WaitSetRunResult::Interrupt | WaitSetRunResult::TerminationRequest => {
+                Err(IpcError::Stopped)
+            }
+            _ if woke => Ok(Wake::Event),
+            _ => Ok(Wake::Tick),
+        }
+    }
+}
