@@ -565,15 +565,7 @@ impl Policy {
         // Bottom-up encoding.
         self.encode_workers(params[0], obs, &mut st.h0[0]);
         for l in 1..=max_h0 {
-            let (lower, upper) = st.h0.split_at_mut(l);
-            self.encode_level(
-                l,
-                params[l],
-                &lower[l - 1],
-                &mut upper[0],
-                &mut st.side_a,
-                &mut st.hidden,
-            );
+            self.encode_level_in(l, params[l], &mut st.h0, &mut st.side_a, &mut st.hidden);
         }
         // Message passing on the levels that need final representations.
         for l in 0..top.max(1) {
@@ -626,6 +618,19 @@ impl Policy {
                 &mut h0[i * rep..(i + 1) * rep],
             );
         }
+    }
+
+    /// [`Self::encode_level`] on `levels[l]` from `levels[l - 1]`.
+    fn encode_level_in(
+        &self,
+        l: usize,
+        p: &[f32],
+        levels: &mut [Vec<f32>],
+        scratch: &mut [f32],
+        hidden: &mut [f32],
+    ) {
+        let (lower, upper) = levels.split_at_mut(l);
+        self.encode_level(l, p, &lower[l - 1], &mut upper[0], scratch, hidden);
     }
 
     /// `h0` of level `l` from `h0` of level `l-1`: aggregate `rho(h0 child)`.
@@ -857,12 +862,10 @@ impl Policy {
                     // h0 of the new observation, bottom-up.
                     self.encode_workers(params[0], next_obs, &mut st.next_h0[0]);
                     for l in 1..top {
-                        let (lower, upper) = st.next_h0.split_at_mut(l);
-                        self.encode_level(
+                        self.encode_level_in(
                             l,
                             params[l],
-                            &lower[l - 1],
-                            &mut upper[0],
+                            &mut st.next_h0,
                             &mut st.side_a,
                             &mut st.hidden,
                         );
@@ -870,7 +873,7 @@ impl Policy {
                         let gd = self.goal_dims[l];
                         let mut sum = 0.0;
                         for k in 0..levels[l].len() {
-                            let h = &upper[0][k * rep..(k + 1) * rep];
+                            let h = &st.next_h0[l][k * rep..(k + 1) * rep];
                             let g = &st.goals[l][k * gd..(k + 1) * gd];
                             let m = rep.min(gd);
                             let (gg, hh, gh) = (
