@@ -564,8 +564,8 @@ impl Policy {
         }
         // Bottom-up encoding.
         self.encode_workers(params[0], obs, &mut st.h0[0]);
-        for l in 1..=max_h0 {
-            self.encode_level_in(l, params[l], &mut st.h0, &mut st.side_a, &mut st.hidden);
+        for (l, &p) in params.iter().enumerate().take(max_h0 + 1).skip(1) {
+            self.encode_level_in(l, p, &mut st.h0, &mut st.side_a, &mut st.hidden);
         }
         // Message passing on the levels that need final representations.
         for l in 0..top.max(1) {

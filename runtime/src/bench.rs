@@ -76,7 +76,10 @@ pub fn run_suite(name: &str, opts: &ClusteringBench) -> anyhow::Result<()> {
         }
         "cmaes" => cmaes_suite(opts, &mut log)?,
         "mujoco" => crate::bench_mujoco::mujoco_suite(opts, &mut log)?,
-        other => anyhow::bail!("unknown bench suite `{other}` (known: clustering, cmaes, mujoco)"),
+        "runtime" => crate::bench_runtime::runtime_suite(opts, &mut log)?,
+        other => anyhow::bail!(
+            "unknown bench suite `{other}` (known: clustering, cmaes, mujoco, runtime)"
+        ),
     }
     log.write(opts.out)?;
     eprintln!("bench: wrote {}", opts.out.display());

@@ -59,6 +59,9 @@ pub struct SimArgs {
     /// Which simulator this is (0-based, below processes.sim.count).
     #[arg(long, default_value_t = 0)]
     pub index: usize,
+    /// Where to write the latency counters (`fgrl launch`: RUN_DIR/profile).
+    #[arg(long)]
+    pub profile_dir: Option<PathBuf>,
 }
 
 /// `fgrl policy`.
@@ -73,6 +76,9 @@ pub struct PolicyArgs {
     /// Config overrides.
     #[arg(long = "set", value_name = "KEY=VALUE")]
     pub set: Vec<String>,
+    /// Where to write the latency counters (`fgrl launch`: RUN_DIR/profile).
+    #[arg(long)]
+    pub profile_dir: Option<PathBuf>,
 }
 
 /// `fgrl trainer`.
@@ -108,7 +114,7 @@ fn stopped(e: &crate::roles::RoleError) -> bool {
 /// `fgrl sim`: exit code.
 pub fn sim(a: SimArgs) -> Result<i32> {
     let cfg = RunConfig::load(&a.config, &a.set)?;
-    match run_sim(&a.run_id, &cfg, a.index) {
+    match run_sim(&a.run_id, &cfg, a.index, a.profile_dir) {
         Ok(()) => Ok(0),
         Err(e) if stopped(&e) => Ok(130),
         Err(e) => Err(e).with_context(|| format!("simulator {}", a.index)),
@@ -118,7 +124,7 @@ pub fn sim(a: SimArgs) -> Result<i32> {
 /// `fgrl policy`: exit code.
 pub fn policy(a: PolicyArgs) -> Result<i32> {
     let cfg = RunConfig::load(&a.config, &a.set)?;
-    match run_policy(&a.run_id, &cfg) {
+    match run_policy(&a.run_id, &cfg, a.profile_dir) {
         Ok(()) => Ok(0),
         Err(e) if stopped(&e) => Ok(130),
         Err(e) => Err(e).context("policy"),

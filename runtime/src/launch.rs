@@ -16,7 +16,7 @@ use std::time::{Duration, Instant};
 
 use crate::config::RunConfig;
 use crate::ipc::graph::{GraphError, ProcessGraph};
-use crate::ipc::{check_run_id, cleanup_dead_nodes, IpcError};
+use crate::ipc::{check_run_id, cleanup_dead_nodes, remove_run_files, IpcError};
 
 /// How long children get to stop after SIGTERM before SIGKILL.
 pub const GRACE: Duration = Duration::from_secs(10);
@@ -120,6 +120,10 @@ impl LaunchPlan {
                 c.arg("--out").arg(&self.run_dir);
             }
         }
+        if role != "trainer" {
+            c.arg("--profile-dir")
+                .arg(self.run_dir.join(crate::profile::DIR));
+        }
         if role == "trainer" && self.quiet {
             c.arg("--quiet");
         }
@@ -197,6 +201,8 @@ pub fn launch(plan: &LaunchPlan, stop: Arc<AtomicBool>) -> Result<bool, LaunchEr
             plan.run_id
         );
     }
+    // Files of half-created services of killed processes (not owned by any node).
+    remove_run_files(&plan.run_id)?;
     let exe = std::env::current_exe().map_err(|source| LaunchError::Spawn {
         role: "fgrl".into(),
         source,

@@ -12,11 +12,13 @@
 
 pub mod bench;
 pub mod bench_mujoco;
+pub mod bench_runtime;
 pub mod cli;
 pub mod config;
 pub mod ipc;
 pub mod launch;
 pub mod metrics;
+pub mod profile;
 pub mod roles;
 pub mod rollout;
 pub mod train;

@@ -78,13 +78,29 @@ enum Command {
     Policy(fgrl_runtime::cli::PolicyArgs),
     /// The trainer process of a launched run.
     Trainer(fgrl_runtime::cli::TrainerArgs),
-    /// Run a benchmark suite (clustering, cmaes, mujoco) and write JSON lines.
+    /// Latency profile of a launched run: p50/p90/p99/max per hop and per
+    /// process, and a Chrome trace (Perfetto) of a window of steps.
+    Profile {
+        /// Run folder of `fgrl launch` (or its profile/ folder).
+        run_dir: PathBuf,
+        /// Where to write the trace (default: RUN_DIR/profile/trace.json).
+        #[arg(long)]
+        trace: Option<PathBuf>,
+    },
+    /// The peer of `fgrl bench runtime`'s ping-pong (started by the bench).
+    #[command(hide = true)]
+    BenchPeer {
+        /// Run id of the bench.
+        #[arg(long)]
+        run_id: String,
+    },
+    /// Run a benchmark suite (clustering, cmaes, mujoco, runtime) and write JSON lines.
     Bench {
         /// Suite name.
         suite: String,
         /// Run config the suite measures (default: configs/clustering/fgnn.toml;
         /// for mujoco the folder `configs`, i.e. its walker, humanoid, cheetah
-        /// and hopper configs).
+        /// and hopper configs; for runtime configs/launch/walker-fgnn.toml).
         #[arg(long)]
         config: Option<PathBuf>,
         /// Generations timed for the per-stage split.
@@ -135,6 +151,10 @@ fn real_main() -> Result<()> {
         Command::Sim(a) => fgrl_runtime::cli::sim(a)?,
         Command::Policy(a) => fgrl_runtime::cli::policy(a)?,
         Command::Trainer(a) => fgrl_runtime::cli::trainer(a)?,
+        Command::BenchPeer { run_id } => {
+            fgrl_runtime::bench_runtime::peer(&run_id)?;
+            0
+        }
         other => return run_command(other),
     };
     std::process::exit(code);
@@ -142,8 +162,18 @@ fn real_main() -> Result<()> {
 
 fn run_command(command: Command) -> Result<()> {
     match command {
-        Command::Launch(_) | Command::Sim(_) | Command::Policy(_) | Command::Trainer(_) => {
+        Command::Launch(_)
+        | Command::Sim(_)
+        | Command::Policy(_)
+        | Command::Trainer(_)
+        | Command::BenchPeer { .. } => {
             unreachable!("handled in real_main")
+        }
+        Command::Profile { run_dir, trace } => {
+            let (table, path) = fgrl_runtime::profile::profile_cmd(&run_dir, trace.as_deref())?;
+            print!("{table}");
+            println!("trace: {}", path.display());
+            Ok(())
         }
         Command::Train {
             config,
@@ -228,10 +258,10 @@ fn run_command(command: Command) -> Result<()> {
         } => {
             let out = out.unwrap_or_else(|| PathBuf::from(format!("runs/bench/{suite}.jsonl")));
             let config = config.unwrap_or_else(|| {
-                PathBuf::from(if suite == "mujoco" {
-                    "configs"
-                } else {
-                    "configs/clustering/fgnn.toml"
+                PathBuf::from(match suite.as_str() {
+                    "mujoco" => "configs",
+                    "runtime" => "configs/launch/walker-fgnn.toml",
+                    _ => "configs/clustering/fgnn.toml",
                 })
             });
             run_suite(

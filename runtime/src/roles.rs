@@ -30,6 +30,7 @@ use crate::ipc::protocol::{
 };
 use crate::ipc::{IpcError, Receiver, RunNode, Sender, Waiter, Wake, LIVENESS_TICK};
 use crate::metrics::GenerationRecord;
+use crate::profile::{Hop, Profiler};
 use crate::rollout::{EnvPrototype, EpisodeResult, SetupError};
 use crate::train::{build_parts, BatchPhase, EpisodeBatch, EpisodeRunner, Experiment, TrainError};
 
@@ -90,8 +91,29 @@ fn protocol(e: String) -> IpcError {
 
 // ---------------------------------------------------------------- simulator
 
-/// Runs simulator `index` of the run until the policy says the run is over.
-pub fn run_sim(run_id: &str, config: &RunConfig, index: usize) -> Result<(), RoleError> {
+/// Runs simulator `index` of the run until the policy says the run is over;
+/// its latency counters go to `profile_dir` (see [`crate::profile`]) at
+/// checkpoints and when it stops.
+pub fn run_sim(
+    run_id: &str,
+    config: &RunConfig,
+    index: usize,
+    profile_dir: Option<PathBuf>,
+) -> Result<(), RoleError> {
+    let mut prof = Profiler::new("sim", index, profile_dir);
+    let r = sim_loop(run_id, config, index, &mut prof);
+    prof.write();
+    r
+}
+
+fn sim_loop(
+    run_id: &str,
+    config: &RunConfig,
+    index: usize,
+    prof: &mut Profiler,
+) -> Result<(), RoleError> {
+    let every = config.run.checkpoint_every.max(1);
+    let mut last_gen = 0u64;
     let graph = ProcessGraph::from_config(config)?;
     if index >= graph.simulators {
         return Err(RoleError::Invalid(format!(
@@ -108,11 +130,26 @@ pub fn run_sim(run_id: &str, config: &RunConfig, index: usize) -> Result<(), Rol
     let waiter = Waiter::new()?;
     loop {
         while let Some(sample) = act_rx.try_receive()? {
+            let recv_ns = now_ns();
             let h = *sample.user_header();
             check_peer(act_rx.channel(), h.version, h.fingerprint).map_err(protocol)?;
             if h.control == control::SHUTDOWN {
                 return Ok(());
             }
+            let generation = h.slots[..graph.slots.min(h.num_slots as usize)]
+                .iter()
+                .filter(|c| c.kind != slot_kind::IDLE)
+                .map(|c| c.tag.generation)
+                .max()
+                .unwrap_or(last_gen);
+            if generation != last_gen {
+                last_gen = generation;
+                if generation.is_multiple_of(every) {
+                    prof.write();
+                }
+            }
+            prof.record(Hop::PolicyToSim, h.policy_done_ns, recv_ns, 0, generation);
+            prof.record(Hop::RoundTrip, h.obs_sent_ns, recv_ns, 0, generation);
             if h.num_slots as usize != graph.slots || h.action_len as usize != act_len {
                 return Err(protocol(format!(
                     "{}: {} slots × {} actions, this simulator has {} × {act_len}",
@@ -158,6 +195,7 @@ pub fn run_sim(run_id: &str, config: &RunConfig, index: usize) -> Result<(), Rol
                     out.slots[k] = rep;
                 }
                 out.sim_sent_ns = now_ns();
+                prof.record(Hop::SimStep, recv_ns, out.sim_sent_ns, 0, generation);
                 out
             })?;
         }
@@ -330,8 +368,21 @@ struct SimLink {
     step: u64,
 }
 
-/// Runs the policy process of the run until the trainer says the run is over.
-pub fn run_policy(run_id: &str, config: &RunConfig) -> Result<(), RoleError> {
+/// Runs the policy process of the run until the trainer says the run is
+/// over; its latency counters go to `profile_dir` at checkpoints and when it stops.
+pub fn run_policy(
+    run_id: &str,
+    config: &RunConfig,
+    profile_dir: Option<PathBuf>,
+) -> Result<(), RoleError> {
+    let mut prof = Profiler::new("policy", 0, profile_dir);
+    let r = policy_loop(run_id, config, &mut prof);
+    prof.write();
+    r
+}
+
+fn policy_loop(run_id: &str, config: &RunConfig, prof: &mut Profiler) -> Result<(), RoleError> {
+    let every = config.run.checkpoint_every.max(1);
     let graph = ProcessGraph::from_config(config)?;
     let (proto, policy) = build_parts(config)?;
     let levels = policy.num_levels();
@@ -376,8 +427,13 @@ pub fn run_policy(run_id: &str, config: &RunConfig) -> Result<(), RoleError> {
     loop {
         // Parameter batches from the trainer.
         while let Some(sample) = params_rx.try_receive()? {
+            let recv_ns = now_ns();
             let h = *sample.user_header();
             check_peer(params_rx.channel(), h.version, h.fingerprint).map_err(protocol)?;
+            prof.record(Hop::ParamsToPolicy, h.sent_ns, recv_ns, 0, h.generation);
+            if h.phase == Phase::Train as u32 && h.generation.is_multiple_of(every) {
+                prof.write();
+            }
             match Phase::from_wire(h.phase) {
                 Some(Phase::Shutdown) => {
                     for s in &sims {
@@ -424,15 +480,24 @@ pub fn run_policy(run_id: &str, config: &RunConfig) -> Result<(), RoleError> {
             });
         }
 
-        // Jobs to simulators whose slots are all free.
+        // Jobs to simulators whose slots are all free, spread evenly over
+        // them (a batch smaller than the slots, e.g. an evaluation, still
+        // runs on every simulator; the schedule never changes the results).
         if let Some(w) = work.as_mut() {
+            let free = sims.iter().filter(|s| !s.busy).count().max(1);
+            let quota = (w.results.len() - w.next_job).div_ceil(free);
             for sim in sims.iter_mut().filter(|s| !s.busy) {
                 if !w.queued() {
                     break;
                 }
                 let mut h = act_header(sim);
                 for (k, slot) in sim.slots.iter_mut().enumerate() {
-                    h.slots[k] = w.assign(slot);
+                    h.slots[k] = if k < quota {
+                        w.assign(slot)
+                    } else {
+                        slot.job = None;
+                        SlotCommand::default()
+                    };
                 }
                 h.policy_done_ns = now_ns();
                 sim.act_tx.send(graph.slots * act_len, |_| h)?;
@@ -461,6 +526,9 @@ pub fn run_policy(run_id: &str, config: &RunConfig) -> Result<(), RoleError> {
                 let Some(w) = work.as_mut() else {
                     continue;
                 };
+                let generation = w.header.generation;
+                let link = sim.index as u32;
+                prof.record(Hop::SimToPolicy, h.sim_sent_ns, recv_ns, link, generation);
                 for (k, slot) in sim.slots.iter().enumerate() {
                     let rep = &h.slots[k];
                     if rep.kind != slot_kind::IDLE && (slot.job.is_none() || rep.tag != slot.tag) {
@@ -494,6 +562,13 @@ pub fn run_policy(run_id: &str, config: &RunConfig) -> Result<(), RoleError> {
                     sim.act_tx.send(graph.slots * act_len, |acts| {
                         ctx.step(slots, w, &h.slots, sample.payload(), acts, &mut cmds);
                         cmds.policy_done_ns = now_ns();
+                        prof.record(
+                            Hop::PolicyCompute,
+                            recv_ns,
+                            cmds.policy_done_ns,
+                            link,
+                            generation,
+                        );
                         cmds
                     })?;
                     sim.step += 1;
@@ -509,6 +584,7 @@ pub fn run_policy(run_id: &str, config: &RunConfig) -> Result<(), RoleError> {
                         &mut scratch,
                         &mut cmds,
                     );
+                    prof.record(Hop::PolicyCompute, recv_ns, now_ns(), link, generation);
                 }
             }
         }
@@ -616,11 +692,19 @@ pub struct IpcRunner {
     returns_rx: Receiver<EpisodeReturn, ReturnsHeader>,
     waiter: Waiter,
     sizes: Vec<usize>,
+    prof: Profiler,
+    checkpoint_every: u64,
 }
 
 impl IpcRunner {
-    /// Joins the run and waits for the policy process to appear.
-    pub fn connect(node: RunNode, sizes: Vec<usize>) -> Result<Self, IpcError> {
+    /// Joins the run and waits for the policy process to appear; the latency
+    /// counters go to `profile_dir` every `checkpoint_every` generations and at the end.
+    pub fn connect(
+        node: RunNode,
+        sizes: Vec<usize>,
+        profile_dir: Option<PathBuf>,
+        checkpoint_every: u64,
+    ) -> Result<Self, IpcError> {
         if sizes.len() > MAX_LEVELS {
             return Err(IpcError::Protocol(format!(
                 "{} levels; the protocol carries at most {MAX_LEVELS}",
@@ -637,6 +721,8 @@ impl IpcRunner {
             returns_rx,
             waiter: Waiter::new()?,
             sizes,
+            prof: Profiler::new("trainer", 0, profile_dir),
+            checkpoint_every: checkpoint_every.max(1),
         })
     }
 
@@ -664,6 +750,9 @@ impl IpcRunner {
         h.num_sets = batch.param_sets.len() as u32;
         h.episodes_per_set = batch.episodes_per_set as u32;
         let set_len = h.set_len();
+        if phase == Phase::Train && batch.generation.is_multiple_of(self.checkpoint_every) {
+            self.prof.write();
+        }
         for set in batch.param_sets {
             let lens: Vec<usize> = set.iter().map(|p| p.len()).collect();
             if lens != self.sizes {
@@ -685,7 +774,12 @@ impl IpcRunner {
             })?;
         loop {
             if let Some(sample) = self.returns_rx.try_receive()? {
+                let recv_ns = now_ns();
                 let rh = *sample.user_header();
+                let g = h.generation;
+                self.prof
+                    .record(Hop::ReturnsToTrainer, rh.sent_ns, recv_ns, 0, g);
+                self.prof.record(Hop::Batch, h.sent_ns, recv_ns, 0, g);
                 check_peer(self.returns_rx.channel(), rh.version, rh.fingerprint)
                     .map_err(IpcError::Protocol)?;
                 if rh.generation != h.generation
@@ -734,6 +828,7 @@ impl IpcRunner {
 
     /// Tells the policy (and through it every simulator) that the run is over.
     pub fn shutdown(&self) -> Result<(), IpcError> {
+        self.prof.write();
         let h = self.header(Phase::Shutdown);
         self.params_tx.send(0, |_| h)?;
         // Give the policy a moment to forward it before our node goes away.
@@ -793,7 +888,12 @@ pub fn run_trainer(
         }
     };
     let node = RunNode::open(run_id, "trainer")?;
-    let runner = match IpcRunner::connect(node, exp.policy().param_counts()) {
+    let runner = match IpcRunner::connect(
+        node,
+        exp.policy().param_counts(),
+        Some(exp.run_dir().join(crate::profile::DIR)),
+        exp.config().run.checkpoint_every,
+    ) {
         Ok(r) => r,
         Err(e) => {
             exp.mark_interrupted()?;

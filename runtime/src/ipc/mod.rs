@@ -110,6 +110,53 @@ pub fn cleanup_dead_nodes(run_id: &str) -> Result<usize, IpcError> {
     Ok(removed)
 }
 
+/// Removes every leftover file of a run none of whose nodes is alive: what
+/// the dead-node cleanup cannot reach, e.g. a service whose creator was killed
+/// half-way (iceoryx2 then reports it as "hangs in creation" to the next run
+/// of that id). Only names `fgrl_<run id>_` followed by an iceoryx2 hash or
+/// id (20+ lowercase hex digits, then `.` or `_`) are touched, so a run whose
+/// id extends this one's (`a` and `a_b`) keeps its files. Returns the count.
+pub fn remove_run_files(run_id: &str) -> Result<usize, IpcError> {
+    if count_nodes(run_id)?.0 > 0 {
+        return Ok(0);
+    }
+    let config = run_config(run_id)?;
+    let root = std::path::PathBuf::from(config.global.root_path().to_string());
+    let shm = std::path::PathBuf::from("/dev/shm");
+    let prefix = format!("fgrl_{run_id}_");
+    let ours = |rest: &str| {
+        let n = rest
+            .bytes()
+            .take_while(|b| b.is_ascii_digit() || (b'a'..=b'f').contains(b))
+            .count();
+        n >= 20 && matches!(rest.as_bytes().get(n), Some(b'.') | Some(b'_'))
+    };
+    let mut removed = 0;
+    let mut dirs = vec![root, shm.clone()];
+    while let Some(d) = dirs.pop() {
+        let Ok(entries) = std::fs::read_dir(&d) else {
+            continue;
+        };
+        for e in entries.flatten() {
+            let Ok(ft) = e.file_type() else { continue };
+            if ft.is_dir() {
+                if d != shm {
+                    dirs.push(e.path());
+                }
+                continue;
+            }
+            let name = e.file_name();
+            let name = name.to_string_lossy();
+            if name.strip_prefix(&prefix).is_some_and(ours)
+                && std::fs::remove_file(e.path()).is_ok()
+            {
+                removed += 1;
+            }
+        }
+    }
+    Ok(removed)
+}
+
 /// Number of live nodes of a run (for tests and diagnostics).
 pub fn count_nodes(run_id: &str) -> Result<(usize, usize), IpcError> {
     let config = run_config(run_id)?;
