@@ -89,12 +89,7 @@ pub fn run_suite(name: &str, opts: &ClusteringBench) -> anyhow::Result<()> {
 fn clustering_throughput(opts: &ClusteringBench, log: &mut BenchLog) -> anyhow::Result<()> {
     let config = RunConfig::load(opts.config, &[])?;
     let (proto, policy) = build_parts(&config)?;
-    let trainer = fgrl_trainer::PopulationTrainer::new(
-        config.optimizer.clone(),
-        policy.param_counts(),
-        config.run.seed,
-    )?;
-    let means = trainer.means();
+    let means = crate::train::initial_means(&config, &policy)?;
     let refs: Vec<&[f32]> = means.iter().map(|p| p.as_slice()).collect();
     // Steps per wall second, and per CPU second of the worker threads (robust
     // on a shared machine: other processes' load does not count).

@@ -164,12 +164,7 @@ mod imp {
             let EnvPrototype::Mujoco(env) = &proto else {
                 bail!("{}: not a MuJoCo environment", path.display());
             };
-            let trainer = fgrl_trainer::PopulationTrainer::new(
-                config.optimizer.clone(),
-                policy.param_counts(),
-                config.run.seed,
-            )?;
-            let means = trainer.means();
+            let means = crate::train::initial_means(&config, &policy)?;
             let params: Vec<&[f32]> = means.iter().map(|p| p.as_slice()).collect();
             let agent = mc.agent.name();
             let model = format!("{:?}", config.model.kind).to_lowercase();

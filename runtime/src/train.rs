@@ -175,6 +175,16 @@ pub fn build_parts(config: &RunConfig) -> Result<(EnvPrototype, Policy), SetupEr
     Ok((proto, policy))
 }
 
+/// The CMA means a fresh run starts from (what the benches evaluate).
+pub fn initial_means(config: &RunConfig, policy: &Policy) -> Result<Vec<Vec<f32>>, TrainError> {
+    let trainer = PopulationTrainer::new(
+        config.optimizer.clone(),
+        policy.param_counts(),
+        config.run.seed,
+    )?;
+    Ok(trainer.means())
+}
+
 fn thread_pool(threads: usize) -> Result<rayon::ThreadPool, SetupError> {
     rayon::ThreadPoolBuilder::new()
         .num_threads(threads)
