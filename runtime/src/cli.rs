@@ -59,6 +59,10 @@ pub struct SimArgs {
     /// Which simulator this is (0-based, below processes.sim.count).
     #[arg(long, default_value_t = 0)]
     pub index: usize,
+    /// Started by `fgrl launch`, which replaces it when it dies (the policy
+    /// may then kill it when it hangs).
+    #[arg(long)]
+    pub managed: bool,
     /// Where to write the latency counters (`fgrl launch`: RUN_DIR/profile).
     #[arg(long)]
     pub profile_dir: Option<PathBuf>,
@@ -114,7 +118,7 @@ fn stopped(e: &crate::roles::RoleError) -> bool {
 /// `fgrl sim`: exit code.
 pub fn sim(a: SimArgs) -> Result<i32> {
     let cfg = RunConfig::load(&a.config, &a.set)?;
-    match run_sim(&a.run_id, &cfg, a.index, a.profile_dir) {
+    match run_sim(&a.run_id, &cfg, a.index, a.managed, a.profile_dir) {
         Ok(()) => Ok(0),
         Err(e) if stopped(&e) => Ok(130),
         Err(e) => Err(e).with_context(|| format!("simulator {}", a.index)),

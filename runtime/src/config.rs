@@ -77,6 +77,9 @@ pub enum EnvConfig {
     /// `model_file` is relative to the config file.
     #[cfg(feature = "mujoco")]
     Mujoco(MujocoConfig),
+    /// Simulators outside fgrl that join the run ([`crate::external`]);
+    /// only under `fgrl launch`.
+    External(crate::external::ExternalConfig),
 }
 
 /// The `[hierarchy]` table. Feudal models (FGNN, FDS) need one; flat models
@@ -186,6 +189,7 @@ impl RunConfig {
                     fix(p);
                 }
             }
+            EnvConfig::External(_) => {}
         }
     }
 

@@ -2,12 +2,15 @@
 //! of a run as children, supervises them and stops them together.
 //!
 //! The process graph is checked before anything starts. Children get the
-//! run id, the config and the overrides on their command line; on Linux each
-//! child is also told to receive SIGTERM should the launcher die. When the
-//! trainer finishes it tells the policy, which tells the simulators; when
-//! any child fails, or Ctrl-C / SIGTERM reaches the launcher, the others are
-//! sent SIGTERM, and after a grace period SIGKILL.
+//! run id, the config and the overrides on their command line (an external
+//! simulator command gets `FGRL_RUN_ID`, `FGRL_SEAT` and `FGRL_MANAGED=1` in
+//! its environment); on Linux each child is also told to receive SIGTERM
+//! should the launcher die. When the trainer finishes it tells the policy,
+//! which tells the simulators. A child that dies is started again (see
+//! [`launch`]); on Ctrl-C / SIGTERM, or when a child keeps dying, the others
+//! are sent SIGTERM, and after a grace period SIGKILL.
 
+use std::collections::VecDeque;
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, ExitStatus};
 use std::sync::atomic::{AtomicBool, Ordering};
@@ -42,13 +45,19 @@ pub enum LaunchError {
         #[source]
         source: std::io::Error,
     },
-    /// A child failed.
-    #[error("{role} exited with {status}; the other processes were stopped")]
-    Child {
+    /// A child kept dying.
+    #[error("{role} died {deaths} times within {window_secs:.0} s (last: {last}); the run was stopped with its checkpoint; fix the cause, then continue with `fgrl launch --resume {}`", run_dir.display())]
+    GaveUp {
         /// The child's role.
         role: String,
-        /// Its exit status.
-        status: ExitStatus,
+        /// Deaths within the window.
+        deaths: usize,
+        /// The window, seconds.
+        window_secs: f64,
+        /// How it died the last time.
+        last: String,
+        /// Run folder.
+        run_dir: PathBuf,
     },
 }
 
@@ -163,10 +172,45 @@ pub fn default_run_id(cfg: &RunConfig) -> String {
     format!("{name}-{}-{t}", std::process::id())
 }
 
+/// What a child is.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+enum Role {
+    Trainer,
+    Policy,
+    Sim(usize),
+    External(usize),
+}
+
+impl std::fmt::Display for Role {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            Role::Trainer => write!(f, "trainer"),
+            Role::Policy => write!(f, "policy"),
+            Role::Sim(i) => write!(f, "sim {i}"),
+            Role::External(i) => write!(f, "external simulator {i}"),
+        }
+    }
+}
+
 struct Running {
-    role: String,
+    role: Role,
     child: Child,
     status: Option<ExitStatus>,
+    /// When it was (re)started after dying, within the restart window.
+    restarts: VecDeque<Instant>,
+}
+
+fn describe(status: &ExitStatus) -> String {
+    use std::os::unix::process::ExitStatusExt;
+    match (status.code(), status.signal()) {
+        (Some(c), _) => format!("exit code {c}"),
+        (None, Some(9)) => "signal 9 (SIGKILL)".into(),
+        (None, Some(15)) => "signal 15 (SIGTERM)".into(),
+        (None, Some(6)) => "signal 6 (SIGABRT)".into(),
+        (None, Some(11)) => "signal 11 (SIGSEGV)".into(),
+        (None, Some(s)) => format!("signal {s}"),
+        _ => status.to_string(),
+    }
 }
 
 fn terminate(children: &mut [Running]) {
@@ -191,8 +235,114 @@ fn terminate(children: &mut [Running]) {
     }
 }
 
+/// The supervisor's notes: stderr and `RUN_DIR/launch.log` (appended).
+struct Log {
+    file: Option<std::fs::File>,
+    t0: Instant,
+}
+
+impl Log {
+    fn open(run_dir: &Path) -> Self {
+        let file = std::fs::create_dir_all(run_dir)
+            .and_then(|_| {
+                std::fs::OpenOptions::new()
+                    .create(true)
+                    .append(true)
+                    .open(run_dir.join(LAUNCH_LOG))
+            })
+            .ok();
+        Log {
+            file,
+            t0: Instant::now(),
+        }
+    }
+
+    fn note(&mut self, msg: &str) {
+        use std::io::Write;
+        eprintln!("fgrl launch: {msg}");
+        if let Some(f) = self.file.as_mut() {
+            let _ = writeln!(f, "{:.3} {msg}", self.t0.elapsed().as_secs_f64());
+        }
+    }
+}
+
+/// The supervisor's log in the run folder: one line per start, death and
+/// restart, with seconds since the launch.
+pub const LAUNCH_LOG: &str = "launch.log";
+
+impl LaunchPlan {
+    fn command(&self, exe: &Path, role: Role, resume: bool) -> Command {
+        match role {
+            Role::Trainer => {
+                if resume && !self.resume {
+                    // A crashed trainer of a new run continues from its checkpoint.
+                    let mut c = Command::new(exe);
+                    c.arg("trainer")
+                        .arg("--run-id")
+                        .arg(&self.run_id)
+                        .arg("--resume")
+                        .arg(&self.run_dir);
+                    if self.quiet {
+                        c.arg("--quiet");
+                    }
+                    die_with_parent(&mut c);
+                    c
+                } else {
+                    self.child(exe, "trainer")
+                }
+            }
+            Role::Policy => self.child(exe, "policy"),
+            Role::Sim(i) => {
+                let mut c = self.child(exe, "sim");
+                c.arg("--index").arg(i.to_string()).arg("--managed");
+                c
+            }
+            Role::External(i) => {
+                let words = self
+                    .graph
+                    .external_command
+                    .as_ref()
+                    .expect("external children only with a command");
+                let mut c = Command::new(&words[0]);
+                c.args(&words[1..])
+                    .env("FGRL_RUN_ID", &self.run_id)
+                    .env("FGRL_SEAT", (self.graph.simulators + i).to_string())
+                    .env("FGRL_MANAGED", "1")
+                    .env("FGRL_CONFIG", &self.config_path)
+                    .env("FGRL_RUN_DIR", &self.run_dir);
+                if let Some(dir) = self
+                    .config_path
+                    .parent()
+                    .filter(|d| !d.as_os_str().is_empty())
+                {
+                    c.current_dir(dir);
+                }
+                die_with_parent(&mut c);
+                c
+            }
+        }
+    }
+}
+
+fn spawn(plan: &LaunchPlan, exe: &Path, role: Role, resume: bool) -> Result<Child, LaunchError> {
+    plan.command(exe, role, resume)
+        .spawn()
+        .map_err(|source| LaunchError::Spawn {
+            role: role.to_string(),
+            source,
+        })
+}
+
 /// Starts every process of the plan and supervises them until the trainer
 /// finishes (Ok(true)), is interrupted (Ok(false)) or something fails.
+///
+/// A child that dies (a signal or a non-zero exit) is started again: a
+/// trainer from the run's checkpoint, a policy or simulator as it was (the
+/// others notice and carry on). A child that dies more than
+/// `processes.max_restarts` times within `processes.restart_window` is given
+/// up on: the others are stopped (the trainer keeps its checkpoint) and
+/// [`LaunchError::GaveUp`] says who and why. Every child is reaped, and the
+/// run's shared-memory files are removed when it is over.
 pub fn launch(plan: &LaunchPlan, stop: Arc<AtomicBool>) -> Result<bool, LaunchError> {
     let removed = cleanup_dead_nodes(&plan.run_id)?;
     if removed > 0 {
@@ -203,32 +353,40 @@ pub fn launch(plan: &LaunchPlan, stop: Arc<AtomicBool>) -> Result<bool, LaunchEr
     }
     // Files of half-created services of killed processes (not owned by any node).
     remove_run_files(&plan.run_id)?;
+    let r = supervise(plan, stop);
+    // Nothing of the run stays in shared memory.
+    cleanup_dead_nodes(&plan.run_id).ok();
+    remove_run_files(&plan.run_id).ok();
+    r
+}
+
+fn supervise(plan: &LaunchPlan, stop: Arc<AtomicBool>) -> Result<bool, LaunchError> {
     let exe = std::env::current_exe().map_err(|source| LaunchError::Spawn {
         role: "fgrl".into(),
         source,
     })?;
-    let mut roles: Vec<(String, Command)> = Vec::new();
-    roles.push(("trainer".into(), plan.child(&exe, "trainer")));
-    roles.push(("policy".into(), plan.child(&exe, "policy")));
-    for i in 0..plan.graph.simulators {
-        let mut c = plan.child(&exe, "sim");
-        c.arg("--index").arg(i.to_string());
-        roles.push((format!("sim {i}"), c));
+    let mut roles = vec![Role::Trainer, Role::Policy];
+    roles.extend((0..plan.graph.simulators).map(Role::Sim));
+    if plan.graph.external_command.is_some() {
+        roles.extend((0..plan.graph.external_seats).map(Role::External));
     }
+    let mut log = Log::open(&plan.run_dir);
     let mut children: Vec<Running> = Vec::new();
-    for (role, mut cmd) in roles {
-        match cmd.spawn() {
+    for role in roles {
+        match spawn(plan, &exe, role, false) {
             Ok(child) => children.push(Running {
                 role,
                 child,
                 status: None,
+                restarts: VecDeque::new(),
             }),
-            Err(source) => {
+            Err(e) => {
                 terminate(&mut children);
-                return Err(LaunchError::Spawn { role, source });
+                return Err(e);
             }
         }
     }
+    let window = plan.graph.restart_window;
     loop {
         if stop.load(Ordering::SeqCst) {
             terminate(&mut children);
@@ -242,8 +400,11 @@ pub fn launch(plan: &LaunchPlan, stop: Arc<AtomicBool>) -> Result<bool, LaunchEr
                 c.status = Some(s);
             }
         }
-        // The trainer decides: 0 = finished, 130 = interrupted, else failed.
-        if let Some(s) = children[0].status {
+        // The trainer decides: 0 = finished, 130 = interrupted, else it crashed.
+        if let Some(s) = children[0]
+            .status
+            .filter(|s| matches!(s.code(), Some(0) | Some(130)))
+        {
             let t0 = Instant::now();
             while children.iter().any(|c| c.status.is_none()) && t0.elapsed() < GRACE {
                 for c in children.iter_mut().filter(|c| c.status.is_none()) {
@@ -254,23 +415,57 @@ pub fn launch(plan: &LaunchPlan, stop: Arc<AtomicBool>) -> Result<bool, LaunchEr
                 std::thread::sleep(Duration::from_millis(20));
             }
             terminate(&mut children);
-            return match s.code() {
-                Some(0) => Ok(true),
-                Some(130) => Ok(false),
-                _ => Err(LaunchError::Child {
-                    role: "trainer".into(),
-                    status: s,
-                }),
+            return Ok(s.code() == Some(0));
+        }
+        for k in 0..children.len() {
+            let Some(status) = children[k].status else {
+                continue;
             };
+            if status.success() && children[k].role != Role::Trainer {
+                continue; // stopped when told to (the run is ending)
+            }
+            let role = children[k].role;
+            let now = Instant::now();
+            let restarts = &mut children[k].restarts;
+            while restarts.front().is_some_and(|t| now - *t > window) {
+                restarts.pop_front();
+            }
+            if restarts.len() >= plan.graph.max_restarts {
+                let n = restarts.len() + 1;
+                log.note(&format!(
+                    "{role} died ({}), {n} time(s) within {:.0} s; giving up (processes.max_restarts = {})",
+                    describe(&status),
+                    window.as_secs_f64(),
+                    plan.graph.max_restarts
+                ));
+                terminate(&mut children);
+                return Err(LaunchError::GaveUp {
+                    role: role.to_string(),
+                    deaths: n,
+                    window_secs: window.as_secs_f64(),
+                    last: describe(&status),
+                    run_dir: plan.run_dir.clone(),
+                });
+            }
+            restarts.push_back(now);
+            let n = restarts.len();
+            log.note(&format!(
+                "{role} died ({}); starting it again (restart {n} of at most {} within {:.0} s)",
+                describe(&status),
+                plan.graph.max_restarts,
+                window.as_secs_f64()
+            ));
+            match spawn(plan, &exe, role, true) {
+                Ok(child) => {
+                    children[k].child = child;
+                    children[k].status = None;
+                }
+                Err(e) => {
+                    terminate(&mut children);
+                    return Err(e);
+                }
+            }
         }
-        if let Some(bad) = children
-            .iter()
-            .find(|c| c.status.is_some_and(|s| !s.success()))
-        {
-            let (role, status) = (bad.role.clone(), bad.status.expect("checked"));
-            terminate(&mut children);
-            return Err(LaunchError::Child { role, status });
-        }
-        std::thread::sleep(Duration::from_millis(50));
+        std::thread::sleep(Duration::from_millis(20));
     }
 }

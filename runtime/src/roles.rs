@@ -15,24 +15,29 @@
 
 use std::path::PathBuf;
 use std::sync::atomic::AtomicBool;
-use std::time::Duration;
+use std::time::{Duration, Instant};
 
 use rayon::prelude::*;
 
-use fgrl_policy::{LevelReturns, Policy, PolicyState, RewardConfig};
-use fgrl_sim::{EpisodeStats, StepOutcome};
-
-use crate::config::RunConfig;
+use crate::config::{EnvConfig, RunConfig};
+use crate::external::AgentDecl;
 use crate::ipc::graph::{GraphError, ProcessGraph};
 use crate::ipc::protocol::{
-    check_peer, control, flags, now_ns, slot_kind, ActHeader, EpisodeReturn, EpisodeTag, ObsHeader,
-    ParamsHeader, Phase, ReturnsHeader, SlotCommand, SlotReport, MAX_LEVELS,
+    check_peer, control, flags, get_name, join_flags, join_status, now_ns, random_id, returns_kind,
+    session_channel, slot_kind, ActHeader, EpisodeReturn, EpisodeTag, JoinReply, JoinRequest,
+    ObsHeader, ParamsHeader, Phase, ReturnsHeader, SlotCommand, SlotReport, ANY_SEAT,
+    LAYOUT_FINGERPRINT, MAX_LEVELS, PROTOCOL_VERSION,
 };
 use crate::ipc::{IpcError, Receiver, RunNode, Sender, Waiter, Wake, LIVENESS_TICK};
 use crate::metrics::GenerationRecord;
 use crate::profile::{Hop, Profiler};
 use crate::rollout::{EnvPrototype, EpisodeResult, SetupError};
+use crate::sim_client::{
+    self, stats_from_wire, ClientError, ClientOptions, JOIN_CHANNEL, JOIN_CHANNEL_PORTS,
+    REPLY_CHANNEL, REPLY_CHANNEL_PORTS,
+};
 use crate::train::{build_parts, BatchPhase, EpisodeBatch, EpisodeRunner, Experiment, TrainError};
+use fgrl_policy::{LevelReturns, Policy, PolicyState, RewardConfig};
 
 /// How long a process waits for its peers to appear at start-up.
 pub const STARTUP_TIMEOUT: Duration = Duration::from_secs(120);
@@ -58,6 +63,9 @@ pub enum RoleError {
     /// A setting does not fit.
     #[error("{0}")]
     Invalid(String),
+    /// The simulator could not serve the run.
+    #[error(transparent)]
+    Client(#[from] ClientError),
 }
 
 impl RoleError {
@@ -91,29 +99,17 @@ fn protocol(e: String) -> IpcError {
 
 // ---------------------------------------------------------------- simulator
 
-/// Runs simulator `index` of the run until the policy says the run is over;
-/// its latency counters go to `profile_dir` (see [`crate::profile`]) at
-/// checkpoints and when it stops.
+/// Runs simulator `index` of the run (a seat of `processes.sim`) until the
+/// run is over; its latency counters go to `profile_dir` (see
+/// [`crate::profile`]) at checkpoints and when it stops. `managed`: started
+/// by `fgrl launch`, which restarts it when it dies.
 pub fn run_sim(
     run_id: &str,
     config: &RunConfig,
     index: usize,
+    managed: bool,
     profile_dir: Option<PathBuf>,
 ) -> Result<(), RoleError> {
-    let mut prof = Profiler::new("sim", index, profile_dir);
-    let r = sim_loop(run_id, config, index, &mut prof);
-    prof.write();
-    r
-}
-
-fn sim_loop(
-    run_id: &str,
-    config: &RunConfig,
-    index: usize,
-    prof: &mut Profiler,
-) -> Result<(), RoleError> {
-    let every = config.run.checkpoint_every.max(1);
-    let mut last_gen = 0u64;
     let graph = ProcessGraph::from_config(config)?;
     if index >= graph.simulators {
         return Err(RoleError::Invalid(format!(
@@ -122,111 +118,28 @@ fn sim_loop(
         )));
     }
     let proto = EnvPrototype::new(&config.env)?;
+    if proto.is_external() {
+        return Err(RoleError::Invalid(format!(
+            "env.kind = \"external\": environment {:?} runs in its own simulator, not in `fgrl sim`",
+            proto.spec().name
+        )));
+    }
     let mut envs: Vec<_> = (0..graph.slots).map(|_| proto.instantiate()).collect();
-    let (obs_len, act_len) = (proto.spec().obs_len(), proto.spec().action_len());
-    let node = RunNode::open(run_id, &format!("sim{index}"))?;
-    let mut act_rx = node.receiver::<f32, ActHeader>(&channel_act(index))?;
-    let obs_tx = node.sender::<f32, ObsHeader>(&channel_obs(index), graph.slots * obs_len)?;
-    let waiter = Waiter::new()?;
-    loop {
-        while let Some(sample) = act_rx.try_receive()? {
-            let recv_ns = now_ns();
-            let h = *sample.user_header();
-            check_peer(act_rx.channel(), h.version, h.fingerprint).map_err(protocol)?;
-            if h.control == control::SHUTDOWN {
-                return Ok(());
-            }
-            let generation = h.slots[..graph.slots.min(h.num_slots as usize)]
-                .iter()
-                .filter(|c| c.kind != slot_kind::IDLE)
-                .map(|c| c.tag.generation)
-                .max()
-                .unwrap_or(last_gen);
-            if generation != last_gen {
-                last_gen = generation;
-                if generation.is_multiple_of(every) {
-                    prof.write();
-                }
-            }
-            prof.record(Hop::PolicyToSim, h.policy_done_ns, recv_ns, 0, generation);
-            prof.record(Hop::RoundTrip, h.obs_sent_ns, recv_ns, 0, generation);
-            if h.num_slots as usize != graph.slots || h.action_len as usize != act_len {
-                return Err(protocol(format!(
-                    "{}: {} slots × {} actions, this simulator has {} × {act_len}",
-                    act_rx.channel(),
-                    h.num_slots,
-                    h.action_len,
-                    graph.slots
-                ))
-                .into());
-            }
-            let actions = sample.payload();
-            obs_tx.send(graph.slots * obs_len, |obs| {
-                let mut out = ObsHeader {
-                    sim_id: index as u32,
-                    step: h.step,
-                    num_slots: graph.slots as u32,
-                    obs_len: obs_len as u32,
-                    ..ObsHeader::default()
-                };
-                for (k, env) in envs.iter_mut().enumerate() {
-                    let cmd = h.slots[k];
-                    let o = &mut obs[k * obs_len..(k + 1) * obs_len];
-                    let mut rep = SlotReport {
-                        kind: cmd.kind,
-                        tag: cmd.tag,
-                        ..SlotReport::default()
-                    };
-                    match cmd.kind {
-                        slot_kind::RESET => env.reset(cmd.seed, o),
-                        slot_kind::STEP => {
-                            let so = env.step(&actions[k * act_len..(k + 1) * act_len], o);
-                            rep.reward = so.reward;
-                            rep.flags = outcome_flags(so);
-                            if so.done() {
-                                let (f, s, n) = stats_wire(env.episode_stats());
-                                rep.flags |= f;
-                                rep.success = s;
-                                rep.nmi = n;
-                            }
-                        }
-                        _ => rep.kind = slot_kind::IDLE,
-                    }
-                    out.slots[k] = rep;
-                }
-                out.sim_sent_ns = now_ns();
-                prof.record(Hop::SimStep, recv_ns, out.sim_sent_ns, 0, generation);
-                out
-            })?;
-        }
-        match waiter.wait(&[act_rx.listener()], LIVENESS_TICK)? {
-            Wake::Event => {}
-            Wake::Tick => act_rx.check_alive()?,
-        }
-    }
-}
-
-fn outcome_flags(o: StepOutcome) -> u32 {
-    (if o.terminated { flags::TERMINATED } else { 0 })
-        | (if o.truncated { flags::TRUNCATED } else { 0 })
-}
-
-fn stats_wire(s: EpisodeStats) -> (u32, f32, f32) {
-    let mut f = 0;
-    if s.success.is_some() {
-        f |= flags::HAS_SUCCESS;
-    }
-    if s.nmi.is_some() {
-        f |= flags::HAS_NMI;
-    }
-    (f, s.success.unwrap_or(f32::NAN), s.nmi.unwrap_or(f32::NAN))
-}
-
-fn stats_from_wire(f: u32, success: f32, nmi: f32) -> EpisodeStats {
-    EpisodeStats {
-        success: (f & flags::HAS_SUCCESS != 0).then_some(success),
-        nmi: (f & flags::HAS_NMI != 0).then_some(nmi),
-    }
+    let agent = AgentDecl::of_spec(&format!("fgrl sim {index}"), proto.spec());
+    let opts = ClientOptions {
+        seat: Some(index),
+        managed,
+        join_timeout: STARTUP_TIMEOUT,
+        profile_every: config.run.checkpoint_every,
+        ..ClientOptions::default()
+    };
+    let mut prof = Profiler::new("sim", index, profile_dir);
+    let r = sim_client::serve(run_id, &mut envs, &agent, &opts, &mut prof);
+    prof.write();
+    r.map_err(|e| match e {
+        ClientError::Ipc(e) => RoleError::Ipc(e),
+        e => RoleError::Client(e),
+    })
 }
 
 // ------------------------------------------------------------------- policy
@@ -307,6 +220,8 @@ struct Work {
     header: ParamsHeader,
     params: Vec<f32>,
     next_job: usize,
+    /// Jobs of lost simulators, run again before new ones (largest first, popped from the end).
+    requeued: Vec<usize>,
     results: Vec<Option<EpisodeReturn>>,
     done: usize,
 }
@@ -328,14 +243,40 @@ impl Work {
         out
     }
 
+    /// Jobs not handed out yet.
+    fn remaining(&self) -> usize {
+        self.results.len() - self.next_job + self.requeued.len()
+    }
+
+    fn queued(&self) -> bool {
+        self.remaining() > 0
+    }
+
+    fn take_job(&mut self) -> Option<usize> {
+        if let Some(j) = self.requeued.pop() {
+            return Some(j);
+        }
+        (self.next_job < self.results.len()).then(|| {
+            self.next_job += 1;
+            self.next_job - 1
+        })
+    }
+
+    /// A job whose simulator was lost runs again from its reset (its seed is
+    /// a function of the job, so the result is the same wherever it runs).
+    fn requeue(&mut self, job: usize) {
+        if self.results[job].is_none() && !self.requeued.contains(&job) {
+            self.requeued.push(job);
+            self.requeued.sort_unstable_by(|a, b| b.cmp(a));
+        }
+    }
+
     /// Hands the next job to `slot`: its reset command.
     fn assign(&mut self, slot: &mut SlotRun) -> SlotCommand {
-        if self.next_job >= self.results.len() {
+        let Some(j) = self.take_job() else {
             slot.job = None;
             return SlotCommand::default();
-        }
-        let j = self.next_job;
-        self.next_job += 1;
+        };
         let eps = self.header.episodes_per_set as usize;
         let (set, episode) = (j / eps, j % eps);
         slot.job = Some(j);
@@ -353,19 +294,101 @@ impl Work {
             tag: slot.tag,
         }
     }
+}
 
-    fn queued(&self) -> bool {
-        self.next_job < self.results.len()
+/// One simulator session, as the policy sees it.
+struct SimLink {
+    seat: u32,
+    nonce: u64,
+    pid: u32,
+    managed: bool,
+    name: String,
+    obs_rx: Receiver<f32, ObsHeader>,
+    act_tx: Sender<f32, ActHeader>,
+    reply: JoinReply,
+    slots: Vec<SlotRun>,
+    /// The simulator's all-idle first batch arrived.
+    ready: bool,
+    /// An action batch is out (or, before `ready`, the first batch is awaited).
+    busy: bool,
+    sent_at: Instant,
+    step: u64,
+}
+
+impl SimLink {
+    fn act_header(&self, act_len: usize) -> ActHeader {
+        ActHeader {
+            sim_id: self.seat,
+            step: self.step + 1,
+            num_slots: self.slots.len() as u32,
+            action_len: act_len as u32,
+            ..ActHeader::default()
+        }
     }
 }
 
-struct SimLink {
-    index: usize,
-    obs_rx: Receiver<f32, ObsHeader>,
-    act_tx: Sender<f32, ActHeader>,
-    slots: Vec<SlotRun>,
-    busy: bool,
-    step: u64,
+/// What the policy knows about the agent simulators must declare.
+struct Admission<'a> {
+    run_id: &'a str,
+    graph: &'a ProcessGraph,
+    spec: &'a fgrl_sim::EnvSpec,
+    morphology: Option<&'a str>,
+}
+
+impl Admission<'_> {
+    /// The seat a join request gets, or why it is refused; `Ok((seat, Some(k)))`
+    /// when link `k` holds the seat and is replaced.
+    fn admit(
+        &self,
+        req: &JoinRequest,
+        edges: &[u32],
+        links: &[SimLink],
+    ) -> Result<(u32, Option<usize>), String> {
+        let name = get_name(&req.name);
+        if req.version != PROTOCOL_VERSION || req.fingerprint != LAYOUT_FINGERPRINT {
+            return Err(format!(
+                "simulator {name:?} speaks fgrl protocol version {} (layout {:#018x}); run {} speaks version {PROTOCOL_VERSION} (layout {LAYOUT_FINGERPRINT:#018x}): use a client of protocol version {PROTOCOL_VERSION}",
+                req.version, req.fingerprint, self.run_id
+            ));
+        }
+        let decl = AgentDecl::read(req, edges)?;
+        decl.check(req.num_slots as usize, self.spec, self.morphology)?;
+        let (launched, seats) = (self.graph.simulators as u32, self.graph.seats() as u32);
+        let holder = |seat: u32| links.iter().position(|l| l.seat == seat);
+        if req.seat == ANY_SEAT {
+            if self.graph.external_seats == 0 {
+                return Err(format!(
+                    "run {} takes no simulators started by hand (processes.external.count is 0)",
+                    self.run_id
+                ));
+            }
+            return (launched..seats)
+                .find(|&s| holder(s).is_none())
+                .map(|s| (s, None))
+                .ok_or_else(|| {
+                    format!(
+                        "all {} external seats of run {} are taken (processes.external.count)",
+                        self.graph.external_seats, self.run_id
+                    )
+                });
+        }
+        let seat = req.seat;
+        if seat >= seats {
+            return Err(format!(
+                "seat {seat} does not exist: run {} has seats 0..{seats} ({launched} for `fgrl launch`'s simulators, {} for simulators started by hand)",
+                self.run_id, self.graph.external_seats
+            ));
+        }
+        match holder(seat) {
+            // The launcher starts one process per seat: a new one means the old one is gone.
+            Some(k) if req.flags & join_flags::MANAGED != 0 => Ok((seat, Some(k))),
+            Some(k) => Err(format!(
+                "seat {seat} of run {} is taken by simulator {:?}",
+                self.run_id, links[k].name
+            )),
+            None => Ok((seat, None)),
+        }
+    }
 }
 
 /// Runs the policy process of the run until the trainer says the run is
@@ -381,6 +404,34 @@ pub fn run_policy(
     r
 }
 
+/// Removes link `k`: its unfinished jobs run again elsewhere; a hung
+/// simulator the launcher manages is killed so that the launcher replaces it.
+fn drop_link(
+    links: &mut Vec<SimLink>,
+    k: usize,
+    work: &mut Option<Work>,
+    reason: &str,
+    kill: bool,
+) {
+    let link = links.remove(k);
+    let mut again = 0;
+    if let Some(w) = work.as_mut() {
+        for j in link.slots.iter().filter_map(|s| s.job) {
+            w.requeue(j);
+            again += 1;
+        }
+    }
+    eprintln!(
+        "fgrl policy: lost simulator {:?} (seat {}, pid {}): {reason}; {again} unfinished episode(s) will run again",
+        link.name, link.seat, link.pid
+    );
+    if kill && link.managed && link.pid > 0 {
+        // SAFETY: kill(2) with a pid the simulator declared; SIGKILL of a
+        // process of this run that stopped answering (the launcher restarts it).
+        unsafe { libc::kill(link.pid as libc::pid_t, libc::SIGKILL) };
+    }
+}
+
 fn policy_loop(run_id: &str, config: &RunConfig, prof: &mut Profiler) -> Result<(), RoleError> {
     let every = config.run.checkpoint_every.max(1);
     let graph = ProcessGraph::from_config(config)?;
@@ -392,54 +443,143 @@ fn policy_loop(run_id: &str, config: &RunConfig, prof: &mut Profiler) -> Result<
         )));
     }
     let sizes = policy.param_counts();
-    let (obs_len, act_len) = (proto.spec().obs_len(), proto.spec().action_len());
+    let spec = proto.spec().clone();
+    let (obs_len, act_len) = (spec.obs_len(), spec.action_len());
+    let morphology = match &config.env {
+        EnvConfig::External(c) => c.morphology.clone(),
+        _ => None,
+    };
+    let admission = Admission {
+        run_id,
+        graph: &graph,
+        spec: &spec,
+        morphology: morphology.as_deref(),
+    };
     let pool = rayon::ThreadPoolBuilder::new()
         .num_threads(graph.policy_threads)
         .build()
         .map_err(|e| RoleError::Invalid(format!("processes.policy.threads: {e}")))?;
 
     let node = RunNode::open(run_id, "policy")?;
+    let session = random_id();
     let mut params_rx = node.receiver::<f32, ParamsHeader>(channel_params())?;
     let returns_tx = node.sender::<EpisodeReturn, ReturnsHeader>(channel_returns(), 1024)?;
-    let mut sims = Vec::with_capacity(graph.simulators);
-    for i in 0..graph.simulators {
-        sims.push(SimLink {
-            index: i,
-            obs_rx: node.receiver::<f32, ObsHeader>(&channel_obs(i))?,
-            act_tx: node.sender::<f32, ActHeader>(&channel_act(i), graph.slots * act_len)?,
-            slots: (0..graph.slots).map(|_| SlotRun::new(&policy)).collect(),
-            busy: false,
-            step: 0,
-        });
-    }
-    for s in &sims {
-        s.act_tx.wait_connected(&node, STARTUP_TIMEOUT)?;
-    }
+    let join_rx = node.receiver_with::<u32, JoinRequest>(JOIN_CHANNEL, JOIN_CHANNEL_PORTS)?;
+    let reply_tx = node.sender_with::<u8, JoinReply>(REPLY_CHANNEL, 256, REPLY_CHANNEL_PORTS)?;
     let waiter = Waiter::new()?;
+    let mut links: Vec<SimLink> = Vec::new();
     let mut work: Option<Work> = None;
-    let act_header = |sim: &SimLink| ActHeader {
-        sim_id: sim.index as u32,
-        step: sim.step + 1,
-        num_slots: graph.slots as u32,
-        action_len: act_len as u32,
-        ..ActHeader::default()
+    let mut last_done: Option<ParamsHeader> = None;
+    let mut last_check = Instant::now();
+    let mut last_served = Instant::now();
+    let sim_wait = graph.sim_wait.map(|w| w.max(STARTUP_TIMEOUT));
+    let hello = |work: &Option<Work>| {
+        returns_tx.send(0, |_| {
+            let mut r = ReturnsHeader {
+                kind: returns_kind::HELLO,
+                policy_session: session,
+                num_levels: levels as u32,
+                sent_ns: now_ns(),
+                ..ReturnsHeader::default()
+            };
+            if let Some(w) = work {
+                r.has_batch = 1;
+                r.trainer_session = w.header.trainer_session;
+                r.generation = w.header.generation;
+                r.phase = w.header.phase;
+            }
+            r
+        })
     };
+    hello(&work)?;
     loop {
+        // Simulators asking to join.
+        while let Some(sample) = join_rx.try_receive()? {
+            let req = *sample.user_header();
+            let name = get_name(&req.name);
+            // A repeated request (our reply crossed it): answer the same again.
+            if let Some(l) = links.iter().find(|l| l.nonce == req.nonce) {
+                let r = l.reply;
+                reply_tx.send(0, |_| r)?;
+                continue;
+            }
+            match admission.admit(&req, sample.payload(), &links) {
+                Err(message) => {
+                    eprintln!(
+                        "fgrl policy: refused simulator {name:?} (pid {}): {message}",
+                        req.pid
+                    );
+                    reply_tx.send(message.len(), |p| {
+                        p.copy_from_slice(message.as_bytes());
+                        JoinReply {
+                            status: join_status::REFUSED,
+                            nonce: req.nonce,
+                            ..JoinReply::default()
+                        }
+                    })?;
+                }
+                Ok((seat, replaced)) => {
+                    if let Some(k) = replaced {
+                        drop_link(
+                            &mut links,
+                            k,
+                            &mut work,
+                            "a new process took its seat",
+                            false,
+                        );
+                    }
+                    let sess = random_id();
+                    let slots = req.num_slots as usize;
+                    let reply = JoinReply {
+                        status: join_status::ACCEPTED,
+                        nonce: req.nonce,
+                        session: sess,
+                        seat,
+                        num_slots: slots as u32,
+                        step_timeout_ms: graph.sim_timeout.as_millis() as u32,
+                        ..JoinReply::default()
+                    };
+                    let link = SimLink {
+                        seat,
+                        nonce: req.nonce,
+                        pid: req.pid,
+                        managed: req.flags & join_flags::MANAGED != 0,
+                        name: name.clone(),
+                        obs_rx: node
+                            .receiver::<f32, ObsHeader>(&session_channel(seat, sess, "obs"))?,
+                        act_tx: node.sender::<f32, ActHeader>(
+                            &session_channel(seat, sess, "act"),
+                            slots * act_len,
+                        )?,
+                        reply,
+                        slots: (0..slots).map(|_| SlotRun::new(&policy)).collect(),
+                        ready: false,
+                        busy: true,
+                        sent_at: Instant::now(),
+                        step: 0,
+                    };
+                    links.push(link);
+                    reply_tx.send(0, |_| reply)?;
+                    eprintln!(
+                        "fgrl policy: simulator {name:?} (pid {}, {slots} slots) joined as seat {seat}",
+                        req.pid
+                    );
+                }
+            }
+        }
+
         // Parameter batches from the trainer.
         while let Some(sample) = params_rx.try_receive()? {
             let recv_ns = now_ns();
             let h = *sample.user_header();
             check_peer(params_rx.channel(), h.version, h.fingerprint).map_err(protocol)?;
             prof.record(Hop::ParamsToPolicy, h.sent_ns, recv_ns, 0, h.generation);
-            if h.phase == Phase::Train as u32 && h.generation.is_multiple_of(every) {
-                prof.write();
-            }
             match Phase::from_wire(h.phase) {
                 Some(Phase::Shutdown) => {
-                    for s in &sims {
-                        s.act_tx.send(0, |_| ActHeader {
+                    for l in &links {
+                        l.act_tx.send(0, |_| ActHeader {
                             control: control::SHUTDOWN,
-                            ..act_header(s)
+                            ..l.act_header(act_len)
                         })?;
                     }
                     return Ok(());
@@ -447,10 +587,14 @@ fn policy_loop(run_id: &str, config: &RunConfig, prof: &mut Profiler) -> Result<
                 None => return Err(protocol(format!("params: unknown phase {}", h.phase)).into()),
                 _ => {}
             }
-            if work.is_some() {
-                return Err(
-                    protocol("params: a new batch before the last one finished".into()).into(),
-                );
+            // The trainer repeats a batch until it hears that it arrived.
+            if work.as_ref().is_some_and(|w| w.header.same_batch(&h))
+                || last_done.is_some_and(|d| d.same_batch(&h))
+            {
+                continue;
+            }
+            if h.phase == Phase::Train as u32 && h.generation.is_multiple_of(every) {
+                prof.write();
             }
             let theirs: Vec<usize> = h.level_sizes[..(h.num_levels as usize).min(MAX_LEVELS)]
                 .iter()
@@ -471,27 +615,40 @@ fn policy_loop(run_id: &str, config: &RunConfig, prof: &mut Profiler) -> Result<
                 ))
                 .into());
             }
+            if let Some(old) = work.take() {
+                // A restarted trainer sends its own batch: the old one is dropped
+                // (reports of its episodes still on the way are ignored).
+                eprintln!(
+                    "fgrl policy: generation {} from a new trainer session replaces generation {}",
+                    h.generation, old.header.generation
+                );
+                for slot in links.iter_mut().flat_map(|l| l.slots.iter_mut()) {
+                    slot.job = None;
+                }
+            }
             work = Some(Work {
                 header: h,
                 params: sample.payload().to_vec(),
                 next_job: 0,
+                requeued: Vec::new(),
                 results: vec![None; h.num_jobs()],
                 done: 0,
             });
+            hello(&work)?;
         }
 
         // Jobs to simulators whose slots are all free, spread evenly over
         // them (a batch smaller than the slots, e.g. an evaluation, still
         // runs on every simulator; the schedule never changes the results).
         if let Some(w) = work.as_mut() {
-            let free = sims.iter().filter(|s| !s.busy).count().max(1);
-            let quota = (w.results.len() - w.next_job).div_ceil(free);
-            for sim in sims.iter_mut().filter(|s| !s.busy) {
+            let free = links.iter().filter(|l| l.ready && !l.busy).count().max(1);
+            let quota = w.remaining().div_ceil(free);
+            for link in links.iter_mut().filter(|l| l.ready && !l.busy) {
                 if !w.queued() {
                     break;
                 }
-                let mut h = act_header(sim);
-                for (k, slot) in sim.slots.iter_mut().enumerate() {
+                let mut h = link.act_header(act_len);
+                for (k, slot) in link.slots.iter_mut().enumerate() {
                     h.slots[k] = if k < quota {
                         w.assign(slot)
                     } else {
@@ -500,53 +657,64 @@ fn policy_loop(run_id: &str, config: &RunConfig, prof: &mut Profiler) -> Result<
                     };
                 }
                 h.policy_done_ns = now_ns();
-                sim.act_tx.send(graph.slots * act_len, |_| h)?;
-                sim.step += 1;
-                sim.busy = true;
+                link.act_tx.send(link.slots.len() * act_len, |_| h)?;
+                link.step += 1;
+                link.busy = true;
+                link.sent_at = Instant::now();
             }
         }
 
         // Observation batches: compute one simulator's actions while the others step.
-        for sim in sims.iter_mut() {
-            while let Some(sample) = sim.obs_rx.try_receive()? {
+        let mut lost: Vec<(usize, String, bool)> = Vec::new();
+        'links: for (li, link) in links.iter_mut().enumerate() {
+            while let Some(sample) = link.obs_rx.try_receive()? {
                 let recv_ns = now_ns();
                 let h = *sample.user_header();
-                check_peer(sim.obs_rx.channel(), h.version, h.fingerprint).map_err(protocol)?;
-                if h.num_slots as usize != graph.slots || h.obs_len as usize != obs_len {
-                    return Err(protocol(format!(
-                        "{}: {} slots × {} observations, expected {} × {obs_len}",
-                        sim.obs_rx.channel(),
-                        h.num_slots,
-                        h.obs_len,
-                        graph.slots
-                    ))
-                    .into());
+                let n = link.slots.len();
+                if let Err(e) = check_peer(link.obs_rx.channel(), h.version, h.fingerprint) {
+                    lost.push((li, e, false));
+                    continue 'links;
                 }
-                sim.busy = false;
+                if h.num_slots as usize != n || h.obs_len as usize != obs_len {
+                    let e = format!(
+                        "it sent {} slots × {} observations, expected {n} × {obs_len}",
+                        h.num_slots, h.obs_len
+                    );
+                    lost.push((li, e, false));
+                    continue 'links;
+                }
+                link.busy = false;
+                if !link.ready {
+                    link.ready = true;
+                    continue;
+                }
                 let Some(w) = work.as_mut() else {
                     continue;
                 };
                 let generation = w.header.generation;
-                let link = sim.index as u32;
-                prof.record(Hop::SimToPolicy, h.sim_sent_ns, recv_ns, link, generation);
-                for (k, slot) in sim.slots.iter().enumerate() {
-                    let rep = &h.slots[k];
-                    if rep.kind != slot_kind::IDLE && (slot.job.is_none() || rep.tag != slot.tag) {
-                        return Err(protocol(format!(
-                            "{}: slot {k} reports {:?}, expected {:?}",
-                            sim.obs_rx.channel(),
-                            rep.tag,
-                            slot.tag
-                        ))
-                        .into());
+                let seat = link.seat;
+                prof.record(Hop::SimToPolicy, h.sim_sent_ns, recv_ns, seat, generation);
+                let mut reports = h.slots;
+                for (k, slot) in link.slots.iter().enumerate() {
+                    let rep = &mut reports[k];
+                    if rep.kind == slot_kind::IDLE {
+                        continue;
+                    }
+                    if slot.job.is_none() {
+                        // An episode of a dropped batch: forget it.
+                        rep.kind = slot_kind::IDLE;
+                    } else if rep.tag != slot.tag {
+                        let e = format!("slot {k} reports {:?}, expected {:?}", rep.tag, slot.tag);
+                        lost.push((li, e, false));
+                        continue 'links;
                     }
                 }
-                let continuing = h.slots[..graph.slots].iter().any(|r| {
+                let continuing = reports[..n].iter().any(|r| {
                     r.kind == slot_kind::RESET
                         || (r.kind == slot_kind::STEP
                             && r.flags & (flags::TERMINATED | flags::TRUNCATED) == 0)
                 });
-                let mut cmds = act_header(sim);
+                let mut cmds = link.act_header(act_len);
                 cmds.obs_sent_ns = h.sim_sent_ns;
                 cmds.policy_recv_ns = recv_ns;
                 let ctx = StepCtx {
@@ -558,34 +726,73 @@ fn policy_loop(run_id: &str, config: &RunConfig, prof: &mut Profiler) -> Result<
                     levels,
                 };
                 if continuing || w.queued() {
-                    let slots = &mut sim.slots;
-                    sim.act_tx.send(graph.slots * act_len, |acts| {
-                        ctx.step(slots, w, &h.slots, sample.payload(), acts, &mut cmds);
+                    let slots = &mut link.slots;
+                    link.act_tx.send(n * act_len, |acts| {
+                        ctx.step(slots, w, &reports, sample.payload(), acts, &mut cmds);
                         cmds.policy_done_ns = now_ns();
                         prof.record(
                             Hop::PolicyCompute,
                             recv_ns,
                             cmds.policy_done_ns,
-                            link,
+                            seat,
                             generation,
                         );
                         cmds
                     })?;
-                    sim.step += 1;
-                    sim.busy = true;
+                    link.step += 1;
+                    link.busy = true;
+                    link.sent_at = Instant::now();
                 } else {
                     // Every slot finishes now and no job is left: record, stay idle.
-                    let mut scratch = vec![0.0; graph.slots * act_len];
+                    let mut scratch = vec![0.0; n * act_len];
                     ctx.step(
-                        &mut sim.slots,
+                        &mut link.slots,
                         w,
-                        &h.slots,
+                        &reports,
                         sample.payload(),
                         &mut scratch,
                         &mut cmds,
                     );
-                    prof.record(Hop::PolicyCompute, recv_ns, now_ns(), link, generation);
+                    prof.record(Hop::PolicyCompute, recv_ns, now_ns(), seat, generation);
                 }
+            }
+        }
+
+        // Liveness, at most every tick: dead processes, silent or hung simulators.
+        if last_check.elapsed() >= LIVENESS_TICK || !lost.is_empty() {
+            last_check = Instant::now();
+            let dead = node.reap_dead()?;
+            for (li, link) in links.iter().enumerate() {
+                let id = format!("{:016x}", link.nonce);
+                if dead.iter().any(|d| d.ends_with(&id)) {
+                    lost.push((li, "its process died".into(), false));
+                } else if link.ready && !link.obs_rx.connected() {
+                    lost.push((li, "it left the run".into(), false));
+                } else if link.busy && link.sent_at.elapsed() > graph.sim_timeout {
+                    let e = format!(
+                        "no answer within {:.1} s (processes.sim.timeout)",
+                        graph.sim_timeout.as_secs_f64()
+                    );
+                    lost.push((li, e, true));
+                }
+            }
+            lost.sort_by(|a, b| b.0.cmp(&a.0));
+            lost.dedup_by_key(|l| l.0);
+            for (li, reason, kill) in lost.drain(..) {
+                drop_link(&mut links, li, &mut work, &reason, kill);
+            }
+            if links.iter().any(|l| l.ready) || work.is_none() {
+                last_served = Instant::now();
+            } else if let Some(w) = sim_wait.filter(|&w| last_served.elapsed() > w) {
+                return Err(RoleError::Invalid(format!(
+                    "no simulator has served run {run_id} for {:.0} s (processes.external.wait): {} launched, {} seats for simulators started by hand",
+                    w.as_secs_f64(),
+                    graph.simulators,
+                    graph.external_seats
+                )));
+            }
+            if work.is_none() {
+                hello(&work)?;
             }
         }
 
@@ -603,19 +810,19 @@ fn policy_loop(run_id: &str, config: &RunConfig, prof: &mut Profiler) -> Result<
                     num_levels: levels as u32,
                     num_episodes: n as u32,
                     sent_ns: now_ns(),
+                    policy_session: session,
+                    trainer_session: w.header.trainer_session,
                     ..ReturnsHeader::default()
                 }
             })?;
+            last_done = Some(w.header);
             continue; // a sample may be waiting already
         }
 
-        let mut listeners = vec![params_rx.listener()];
-        listeners.extend(sims.iter().map(|s| s.obs_rx.listener()));
+        let mut listeners = vec![params_rx.listener(), join_rx.listener()];
+        listeners.extend(links.iter().map(|l| l.obs_rx.listener()));
         if waiter.wait(&listeners, LIVENESS_TICK)? == Wake::Tick {
-            params_rx.check_alive()?;
-            for s in sims.iter_mut() {
-                s.obs_rx.check_alive()?;
-            }
+            params_rx.check_alive().ok();
         }
     }
 }
@@ -686,6 +893,11 @@ impl StepCtx<'_> {
 
 /// Runs an [`Experiment`]'s episode batches on the policy and simulator
 /// processes: one `params` sample out, one `returns` sample back per batch.
+///
+/// The batch is sent again until the policy acknowledges it (a hello naming
+/// it), and again whenever a policy with another session says hello (the
+/// policy was restarted and lost it), so a policy crash costs the batch's
+/// episodes, never the generation.
 pub struct IpcRunner {
     node: RunNode,
     params_tx: Sender<f32, ParamsHeader>,
@@ -694,7 +906,11 @@ pub struct IpcRunner {
     sizes: Vec<usize>,
     prof: Profiler,
     checkpoint_every: u64,
+    session: u64,
 }
+
+/// How long the trainer waits for the policy to acknowledge a batch before it sends it again.
+pub const ACK_TIMEOUT: Duration = Duration::from_secs(1);
 
 impl IpcRunner {
     /// Joins the run and waits for the policy process to appear; the latency
@@ -723,6 +939,7 @@ impl IpcRunner {
             sizes,
             prof: Profiler::new("trainer", 0, profile_dir),
             checkpoint_every: checkpoint_every.max(1),
+            session: random_id(),
         })
     }
 
@@ -730,12 +947,27 @@ impl IpcRunner {
         let mut h = ParamsHeader {
             phase: phase as u32,
             num_levels: self.sizes.len() as u32,
+            trainer_session: self.session,
             ..ParamsHeader::default()
         };
         for (d, &s) in h.level_sizes.iter_mut().zip(&self.sizes) {
             *d = s as u32;
         }
         h
+    }
+
+    fn send_batch(&self, batch: &EpisodeBatch, h: &mut ParamsHeader) -> Result<(), IpcError> {
+        let set_len = h.set_len();
+        self.params_tx
+            .send(batch.param_sets.len() * set_len, |out| {
+                let mut at = 0;
+                for level in batch.param_sets.iter().flatten() {
+                    out[at..at + level.len()].copy_from_slice(level);
+                    at += level.len();
+                }
+                h.sent_ns = now_ns();
+                *h
+            })
     }
 
     fn run_batch(&mut self, batch: &EpisodeBatch) -> Result<Vec<EpisodeResult>, IpcError> {
@@ -749,7 +981,6 @@ impl IpcRunner {
         h.common_seeds = batch.common_seeds as u32;
         h.num_sets = batch.param_sets.len() as u32;
         h.episodes_per_set = batch.episodes_per_set as u32;
-        let set_len = h.set_len();
         if phase == Phase::Train && batch.generation.is_multiple_of(self.checkpoint_every) {
             self.prof.write();
         }
@@ -762,34 +993,50 @@ impl IpcRunner {
                 )));
             }
         }
-        self.params_tx
-            .send(batch.param_sets.len() * set_len, |out| {
-                let mut at = 0;
-                for level in batch.param_sets.iter().flatten() {
-                    out[at..at + level.len()].copy_from_slice(level);
-                    at += level.len();
-                }
-                h.sent_ns = now_ns();
-                h
-            })?;
+        self.send_batch(batch, &mut h)?;
+        let first_sent_ns = h.sent_ns;
+        let mut sent_at = Instant::now();
+        let mut acked_by: Option<u64> = None;
+        let mut policy_missing: Option<Instant> = None;
         loop {
-            if let Some(sample) = self.returns_rx.try_receive()? {
+            while let Some(sample) = self.returns_rx.try_receive()? {
                 let recv_ns = now_ns();
                 let rh = *sample.user_header();
+                check_peer(self.returns_rx.channel(), rh.version, rh.fingerprint)
+                    .map_err(IpcError::Protocol)?;
+                let ours = rh.trainer_session == h.trainer_session
+                    && rh.generation == h.generation
+                    && rh.phase == h.phase;
+                if rh.kind == returns_kind::HELLO {
+                    if rh.has_batch != 0 && ours {
+                        acked_by = Some(rh.policy_session);
+                    } else if acked_by.is_some_and(|p| p != rh.policy_session) {
+                        eprintln!(
+                            "fgrl trainer: the policy process was restarted; sending generation {} again",
+                            h.generation
+                        );
+                        self.send_batch(batch, &mut h)?;
+                        sent_at = Instant::now();
+                        acked_by = None;
+                    }
+                    continue;
+                }
+                if !ours {
+                    continue; // returns of a batch of an earlier trainer process
+                }
                 let g = h.generation;
                 self.prof
                     .record(Hop::ReturnsToTrainer, rh.sent_ns, recv_ns, 0, g);
-                self.prof.record(Hop::Batch, h.sent_ns, recv_ns, 0, g);
-                check_peer(self.returns_rx.channel(), rh.version, rh.fingerprint)
-                    .map_err(IpcError::Protocol)?;
-                if rh.generation != h.generation
-                    || rh.phase != h.phase
-                    || rh.num_episodes as usize != h.num_jobs()
+                self.prof.record(Hop::Batch, first_sent_ns, recv_ns, 0, g);
+                if rh.num_episodes as usize != h.num_jobs()
                     || sample.payload().len() != h.num_jobs()
                 {
                     return Err(IpcError::Protocol(format!(
-                        "returns of generation {} phase {} with {} episodes; expected generation {} phase {} with {}",
-                        rh.generation, rh.phase, rh.num_episodes, h.generation, h.phase, h.num_jobs()
+                        "returns of generation {} phase {} with {} episodes; expected {}",
+                        rh.generation,
+                        rh.phase,
+                        rh.num_episodes,
+                        h.num_jobs()
                     )));
                 }
                 let levels = self.sizes.len();
@@ -813,14 +1060,28 @@ impl IpcRunner {
                     })
                     .collect();
             }
+            if acked_by.is_none() && sent_at.elapsed() > ACK_TIMEOUT && self.params_tx.connected() {
+                self.send_batch(batch, &mut h)?;
+                sent_at = Instant::now();
+            }
             if self
                 .waiter
                 .wait(&[self.returns_rx.listener()], LIVENESS_TICK)?
                 == Wake::Tick
             {
-                self.returns_rx.check_alive()?;
-                if !self.params_tx.connected() {
-                    return Err(IpcError::PeerGone("the policy process stopped".into()));
+                // A killed policy's ports linger until its node is removed.
+                self.node.reap_dead()?;
+                if self.params_tx.connected() {
+                    policy_missing = None;
+                } else {
+                    acked_by = None;
+                    let t = *policy_missing.get_or_insert_with(Instant::now);
+                    if t.elapsed() > STARTUP_TIMEOUT {
+                        return Err(IpcError::PeerGone(format!(
+                            "no policy process for {:.0} s",
+                            STARTUP_TIMEOUT.as_secs_f64()
+                        )));
+                    }
                 }
             }
         }

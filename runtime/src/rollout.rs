@@ -34,6 +34,8 @@ pub enum EnvPrototype {
     /// A modular MuJoCo agent (clones share the loaded model).
     #[cfg(feature = "mujoco")]
     Mujoco(ModularMujocoEnv),
+    /// Simulators outside fgrl: only the description (no environment runs here).
+    External(Box<EnvSpec>),
 }
 
 impl EnvPrototype {
@@ -43,11 +45,24 @@ impl EnvPrototype {
             EnvConfig::Clustering(c) => EnvPrototype::Clustering(ClusteringEnv::new(c)?),
             #[cfg(feature = "mujoco")]
             EnvConfig::Mujoco(c) => EnvPrototype::Mujoco(ModularMujocoEnv::new(c)?),
+            EnvConfig::External(c) => EnvPrototype::External(Box::new(c.spec()?)),
         })
     }
+    /// True for simulators outside fgrl, whose environments only run there.
+    pub fn is_external(&self) -> bool {
+        matches!(self, EnvPrototype::External(_))
+    }
     /// A fresh environment slot.
+    ///
+    /// # Panics
+    /// For an external environment (check [`EnvPrototype::is_external`]):
+    /// it runs in another process.
     pub fn instantiate(&self) -> Box<dyn Env> {
         match self {
+            EnvPrototype::External(s) => panic!(
+                "environment {:?} is external: it runs in a simulator process, not in fgrl",
+                s.name
+            ),
             EnvPrototype::Clustering(e) => Box::new(e.clone()),
             #[cfg(feature = "mujoco")]
             EnvPrototype::Mujoco(e) => Box::new(e.clone()),
@@ -59,6 +74,7 @@ impl EnvPrototype {
             EnvPrototype::Clustering(e) => e.spec(),
             #[cfg(feature = "mujoco")]
             EnvPrototype::Mujoco(e) => e.spec(),
+            EnvPrototype::External(s) => s,
         }
     }
 }

@@ -329,6 +329,13 @@ impl Experiment {
 
     /// Runs one generation: ask, episodes, tell, evaluation, metrics, checkpoint.
     pub fn step_generation(&mut self) -> Result<GenerationRecord, TrainError> {
+        if self.runner.is_none() && self.proto.is_external() {
+            return Err(SetupError::Config(format!(
+                "env.kind = \"external\" ({:?}): its simulators run in other processes; train it with `fgrl launch`",
+                self.proto.spec().name
+            ))
+            .into());
+        }
         let t0 = Instant::now();
         let generation = self.trainer.ask();
         let t_ask = t0.elapsed().as_secs_f64();

@@ -1,9 +1,17 @@
 //! The `[processes]` table of a run config: the process graph of `fgrl launch`.
 //!
 //! ```toml
+//! [processes]
+//! max_restarts = 5      # a process that dies more often than this …
+//! restart_window = 60   # … within this many seconds is given up on
 //! [processes.sim]
-//! count = 2      # simulator processes
+//! count = 2      # simulator processes started by `fgrl launch`
 //! slots = 8      # environment slots per simulator
+//! timeout = 30   # seconds a simulator may take to answer one action batch
+//! [processes.external]
+//! count = 1      # seats for simulators started by hand (`--run-id`)
+//! wait = 300     # seconds the run waits while no simulator is connected (0: forever)
+//! command = ["python3", "my_sim.py"]   # optional: `fgrl launch` starts and supervises it
 //! [processes.policy]
 //! threads = 1    # threads of the policy process
 //! [processes.trainer]
@@ -12,20 +20,46 @@
 //! Validated before anything starts; every error names the field.
 
 use super::protocol::MAX_SLOTS;
+
+/// Most simulators (launched and external) one run can have.
+pub const MAX_SEATS: usize = 64;
 use crate::config::RunConfig;
 
+use std::time::Duration;
+
 /// The roles a process can have.
-pub const ROLES: [&str; 3] = ["sim", "policy", "trainer"];
+pub const ROLES: [&str; 4] = ["sim", "external", "policy", "trainer"];
+/// Keys of the `[processes]` table itself (besides the role tables).
+pub const SUPERVISOR_KEYS: [&str; 2] = ["max_restarts", "restart_window"];
 
 /// A validated process graph.
-#[derive(Clone, Debug, PartialEq, Eq)]
+#[derive(Clone, Debug, PartialEq)]
 pub struct ProcessGraph {
-    /// Simulator processes.
+    /// Simulator processes started by `fgrl launch` (seats `0..simulators`).
     pub simulators: usize,
-    /// Environment slots per simulator.
+    /// Environment slots per launched simulator.
     pub slots: usize,
     /// Threads of the policy process.
     pub policy_threads: usize,
+    /// How long a simulator may take to answer one action batch.
+    pub sim_timeout: Duration,
+    /// Seats for simulators started by hand (seats `simulators..simulators + external_seats`).
+    pub external_seats: usize,
+    /// How long the run waits while no simulator is connected (`None`: forever).
+    pub sim_wait: Option<Duration>,
+    /// A command `fgrl launch` starts for each external seat, if any.
+    pub external_command: Option<Vec<String>>,
+    /// Restarts of one process allowed within `restart_window`.
+    pub max_restarts: usize,
+    /// The window of `max_restarts`.
+    pub restart_window: Duration,
+}
+
+impl ProcessGraph {
+    /// All seats: launched simulators first, then external ones.
+    pub fn seats(&self) -> usize {
+        self.simulators + self.external_seats
+    }
 }
 
 /// A process graph that cannot run; the message names the field.
@@ -33,13 +67,58 @@ pub struct ProcessGraph {
 #[error("process graph: {0}")]
 pub struct GraphError(pub String);
 
+fn field_name(role: &str, key: &str) -> String {
+    if role.is_empty() {
+        format!("processes.{key}")
+    } else {
+        format!("processes.{role}.{key}")
+    }
+}
+
+fn seconds(
+    table: &toml::Table,
+    role: &str,
+    key: &str,
+    default: f64,
+    min: f64,
+) -> Result<f64, GraphError> {
+    let field = field_name(role, key);
+    let v = match table.get(key) {
+        None => default,
+        Some(toml::Value::Integer(i)) => *i as f64,
+        Some(toml::Value::Float(f)) => *f,
+        Some(other) => {
+            return Err(GraphError(format!(
+                "{field} must be a number of seconds, not {}",
+                other.type_str()
+            )))
+        }
+    };
+    if !(v >= min && v.is_finite()) {
+        return Err(GraphError(format!(
+            "{field} must be at least {min} s (is {v})"
+        )));
+    }
+    Ok(v)
+}
+
 fn uint(
     table: &toml::Table,
     role: &str,
     key: &str,
     default: Option<i64>,
 ) -> Result<usize, GraphError> {
-    let field = format!("processes.{role}.{key}");
+    uint_min(table, role, key, default, 1)
+}
+
+fn uint_min(
+    table: &toml::Table,
+    role: &str,
+    key: &str,
+    default: Option<i64>,
+    min: i64,
+) -> Result<usize, GraphError> {
+    let field = field_name(role, key);
     let v = match table.get(key) {
         None => default.ok_or_else(|| GraphError(format!("{field} is missing")))?,
         Some(toml::Value::Integer(i)) => *i,
@@ -50,8 +129,10 @@ fn uint(
             )))
         }
     };
-    if v < 1 {
-        return Err(GraphError(format!("{field} must be at least 1 (is {v})")));
+    if v < min {
+        return Err(GraphError(format!(
+            "{field} must be at least {min} (is {v})"
+        )));
     }
     Ok(v as usize)
 }
@@ -85,10 +166,14 @@ impl ProcessGraph {
         let empty = toml::Table::new();
         let mut roles = std::collections::BTreeMap::new();
         for (role, v) in table {
+            if SUPERVISOR_KEYS.contains(&role.as_str()) {
+                continue;
+            }
             if !ROLES.contains(&role.as_str()) {
                 return Err(GraphError(format!(
-                    "processes.{role}: unknown role (known: {})",
-                    ROLES.join(", ")
+                    "processes.{role}: unknown role (known: {}; settings: {})",
+                    ROLES.join(", "),
+                    SUPERVISOR_KEYS.join(", ")
                 )));
             }
             let t = v.as_table().ok_or_else(|| {
@@ -98,19 +183,67 @@ impl ProcessGraph {
             })?;
             roles.insert(role.as_str(), t);
         }
-        let sim = roles.get("sim").copied().ok_or_else(|| {
-            GraphError(
-                "processes.sim is missing: a run needs at least one simulator process".into(),
-            )
-        })?;
-        known_keys(sim, "sim", &["count", "slots"])?;
-        let simulators = uint(sim, "sim", "count", None)?;
-        let slots = uint(sim, "sim", "slots", None)?;
+        let sim = roles.get("sim").copied().unwrap_or(&empty);
+        let external = roles.get("external").copied().unwrap_or(&empty);
+        known_keys(sim, "sim", &["count", "slots", "timeout"])?;
+        known_keys(external, "external", &["count", "wait", "command"])?;
+        let external_seats = uint_min(external, "external", "count", Some(0), 0)?;
+        let simulators = uint_min(sim, "sim", "count", Some(0), 0)?;
+        if simulators == 0 && external_seats == 0 {
+            return Err(GraphError(
+                "processes.sim.count is missing or 0 and there is no processes.external.count: a run needs at least one simulator".into(),
+            ));
+        }
+        let slots = if simulators > 0 {
+            uint(sim, "sim", "slots", None)?
+        } else {
+            uint(sim, "sim", "slots", Some(1))?
+        };
         if slots > MAX_SLOTS {
             return Err(GraphError(format!(
                 "processes.sim.slots = {slots} exceeds the protocol's {MAX_SLOTS} slots per simulator; add simulator processes instead"
             )));
         }
+        let sim_timeout = Duration::from_secs_f64(seconds(sim, "sim", "timeout", 30.0, 0.1)?);
+        let wait = seconds(external, "external", "wait", 300.0, 0.0)?;
+        let sim_wait = (wait > 0.0).then(|| Duration::from_secs_f64(wait));
+        let external_command = match external.get("command") {
+            None => None,
+            Some(toml::Value::Array(a)) => {
+                let words = a
+                    .iter()
+                    .map(|v| v.as_str().map(str::to_string))
+                    .collect::<Option<Vec<_>>>()
+                    .filter(|w| !w.is_empty())
+                    .ok_or_else(|| {
+                        GraphError(
+                            "processes.external.command must be a non-empty array of strings, e.g. [\"python3\", \"sim.py\"]".into(),
+                        )
+                    })?;
+                if external_seats == 0 {
+                    return Err(GraphError(
+                        "processes.external.command is set but processes.external.count is 0"
+                            .into(),
+                    ));
+                }
+                Some(words)
+            }
+            Some(other) => {
+                return Err(GraphError(format!(
+                    "processes.external.command must be an array of strings, not {}",
+                    other.type_str()
+                )))
+            }
+        };
+        if simulators + external_seats > MAX_SEATS {
+            return Err(GraphError(format!(
+                "processes.sim.count + processes.external.count = {} exceeds {MAX_SEATS} simulators",
+                simulators + external_seats
+            )));
+        }
+        let max_restarts = uint_min(table, "", "max_restarts", Some(5), 0)?;
+        let restart_window =
+            Duration::from_secs_f64(seconds(table, "", "restart_window", 60.0, 1.0)?);
         let policy = roles.get("policy").copied().unwrap_or(&empty);
         known_keys(policy, "policy", &["threads"])?;
         let policy_threads = uint(policy, "policy", "threads", Some(1))?;
@@ -123,6 +256,12 @@ impl ProcessGraph {
             simulators,
             slots,
             policy_threads,
+            sim_timeout,
+            external_seats,
+            sim_wait,
+            external_command,
+            max_restarts,
+            restart_window,
         })
     }
 }
@@ -139,14 +278,16 @@ mod tests {
     #[test]
     fn good_graph_with_defaults() {
         let g = parse("[processes.sim]\ncount = 2\nslots = 4\n").unwrap();
-        assert_eq!(
-            g,
-            ProcessGraph {
-                simulators: 2,
-                slots: 4,
-                policy_threads: 1
-            }
-        );
+        assert_eq!((g.simulators, g.slots, g.policy_threads), (2, 4, 1));
+        assert_eq!(g.sim_timeout, Duration::from_secs(30));
+        assert_eq!((g.external_seats, g.max_restarts), (0, 5));
+        let g = parse(
+            "[processes]\nmax_restarts = 2\n[processes.external]\ncount = 2\nwait = 0\ncommand = [\"sh\", \"x\"]\n",
+        )
+        .unwrap();
+        assert_eq!((g.simulators, g.external_seats, g.seats()), (0, 2, 2));
+        assert_eq!(g.sim_wait, None);
+        assert_eq!(g.external_command.as_deref().unwrap().len(), 2);
     }
 
     #[test]
@@ -156,6 +297,22 @@ mod tests {
             (
                 "[processes.sim]\ncount = 0\nslots = 4\n",
                 "processes.sim.count",
+            ),
+            (
+                "[processes.sim]\ncount = 1\nslots = 4\ntimeout = 0\n",
+                "processes.sim.timeout",
+            ),
+            (
+                "[processes.external]\ncount = 1\ncommand = \"sim.py\"\n",
+                "processes.external.command",
+            ),
+            (
+                "[processes.sim]\ncount = 1\nslots = 4\n[processes.external]\ncommand = [\"a\"]\n",
+                "processes.external.command",
+            ),
+            (
+                "[processes]\nmax_restart = 1\n[processes.sim]\ncount = 1\nslots = 4\n",
+                "processes.max_restart",
             ),
             (
                 "[processes.sim]\ncount = 1\nslots = 0\n",

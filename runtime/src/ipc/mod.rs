@@ -20,6 +20,7 @@ pub mod protocol;
 use std::fmt::Debug;
 use std::time::{Duration, Instant};
 
+use iceoryx2::node::NodeView;
 use iceoryx2::port::listener::Listener;
 use iceoryx2::port::notifier::Notifier;
 use iceoryx2::port::publisher::Publisher;
@@ -34,7 +35,7 @@ use iceoryx2::waitset::WaitSetRunResult;
 pub type Svc = ipc::Service;
 
 /// How long a blocked wait sleeps at most before it checks that its peers are alive.
-pub const LIVENESS_TICK: Duration = Duration::from_millis(500);
+pub const LIVENESS_TICK: Duration = Duration::from_millis(250);
 
 /// Errors of the data plane.
 #[derive(Debug, thiserror::Error)]
@@ -96,12 +97,22 @@ pub fn run_config(run_id: &str) -> Result<Config, IpcError> {
 /// Removes the resources of this run's dead nodes (processes killed before
 /// they could clean up); returns how many nodes were removed.
 pub fn cleanup_dead_nodes(run_id: &str) -> Result<usize, IpcError> {
-    let config = run_config(run_id)?;
-    let mut removed = 0;
-    Node::<Svc>::list(&config, |state| {
+    Ok(reap_dead_nodes(&run_config(run_id)?)?.len())
+}
+
+/// Removes the resources of the dead nodes of a run config; returns the names
+/// of the nodes removed (so a supervisor can tell whom it lost).
+pub fn reap_dead_nodes(config: &Config) -> Result<Vec<String>, IpcError> {
+    let mut removed = Vec::new();
+    Node::<Svc>::list(config, |state| {
         if let NodeState::Dead(view) = state {
+            let name = view
+                .details()
+                .as_ref()
+                .map(|d| d.name().to_string())
+                .unwrap_or_default();
             if view.try_remove_stale_resources().is_ok() {
-                removed += 1;
+                removed.push(name);
             }
         }
         CallbackProgression::Continue
@@ -180,6 +191,24 @@ type ServicePair<T, H> = (PubSubFactory<Svc, [T], H>, EventFactory<Svc>);
 pub struct RunNode {
     node: Node<Svc>,
     run_id: String,
+    config: Config,
+}
+
+/// How many ports of each side a channel has room for.
+#[derive(Clone, Copy, Debug)]
+pub struct Ports {
+    /// Publishers (and notifiers).
+    pub senders: usize,
+    /// Subscribers (and listeners).
+    pub receivers: usize,
+}
+
+impl Ports {
+    /// One sender, one receiver: every data channel.
+    pub const ONE_TO_ONE: Ports = Ports {
+        senders: 1,
+        receivers: 1,
+    };
 }
 
 /// Element types of payload slices.
@@ -209,7 +238,13 @@ impl RunNode {
         Ok(RunNode {
             node,
             run_id: run_id.to_string(),
+            config,
         })
+    }
+
+    /// Removes this run's dead nodes; returns their names.
+    pub fn reap_dead(&self) -> Result<Vec<String>, IpcError> {
+        reap_dead_nodes(&self.config)
     }
 
     /// The run id.
@@ -225,6 +260,7 @@ impl RunNode {
     fn services<T: Element, H: Header>(
         &self,
         channel: &str,
+        ports: Ports,
     ) -> Result<ServicePair<T, H>, IpcError> {
         let name = self.name(channel)?;
         let pubsub = self
@@ -232,8 +268,8 @@ impl RunNode {
             .service_builder(&name)
             .publish_subscribe::<[T]>()
             .user_header::<H>()
-            .max_publishers(1)
-            .max_subscribers(1)
+            .max_publishers(ports.senders)
+            .max_subscribers(ports.receivers)
             .history_size(0)
             .subscriber_max_buffer_size(4)
             .subscriber_max_borrowed_samples(2)
@@ -243,8 +279,8 @@ impl RunNode {
             .node
             .service_builder(&name)
             .event()
-            .max_notifiers(1)
-            .max_listeners(1)
+            .max_notifiers(ports.senders)
+            .max_listeners(ports.receivers)
             .open_or_create()
             .map_err(|e| ice(&format!("event service {channel}"), e))?;
         Ok((pubsub, event))
@@ -257,7 +293,17 @@ impl RunNode {
         channel: &str,
         initial_len: usize,
     ) -> Result<Sender<T, H>, IpcError> {
-        let (pubsub, event) = self.services::<T, H>(channel)?;
+        self.sender_with(channel, initial_len, Ports::ONE_TO_ONE)
+    }
+
+    /// [`RunNode::sender`] on a channel with room for `ports`.
+    pub fn sender_with<T: Element, H: Header>(
+        &self,
+        channel: &str,
+        initial_len: usize,
+        ports: Ports,
+    ) -> Result<Sender<T, H>, IpcError> {
+        let (pubsub, event) = self.services::<T, H>(channel, ports)?;
         let publisher = pubsub
             .publisher_builder()
             .initial_max_slice_len(initial_len.max(1))
@@ -282,7 +328,16 @@ impl RunNode {
         &self,
         channel: &str,
     ) -> Result<Receiver<T, H>, IpcError> {
-        let (pubsub, event) = self.services::<T, H>(channel)?;
+        self.receiver_with(channel, Ports::ONE_TO_ONE)
+    }
+
+    /// [`RunNode::receiver`] on a channel with room for `ports`.
+    pub fn receiver_with<T: Element, H: Header>(
+        &self,
+        channel: &str,
+        ports: Ports,
+    ) -> Result<Receiver<T, H>, IpcError> {
+        let (pubsub, event) = self.services::<T, H>(channel, ports)?;
         let subscriber = pubsub
             .subscriber_builder()
             .create()
@@ -396,6 +451,11 @@ impl<T: Element, H: Header> Receiver<T, H> {
         self.subscriber
             .receive()
             .map_err(|e| ice(&format!("receive on {}", self.channel), e))
+    }
+
+    /// True while a sending end exists.
+    pub fn connected(&self) -> bool {
+        self.pubsub.dynamic_config().number_of_publishers() > 0
     }
 
     /// Fails once the sending end, seen before, has gone.

@@ -2,7 +2,7 @@
 //! a process boundary, in one module.
 //!
 //! All types are `#[repr(C)]`, contain only fixed-width numbers and fixed
-//! arrays, and carry an explicit iceoryx2 type name (`fgrl.v1.*`), so an
+//! arrays, and carry an explicit iceoryx2 type name (`fgrl.*`), so an
 //! external simulator written in C or C++ can speak the protocol by mirroring
 //! these structs. iceoryx2 compares type name, size and alignment when a port
 //! opens a service; on top of that every header carries [`PROTOCOL_VERSION`]
@@ -30,7 +30,7 @@ use iceoryx2::prelude::ZeroCopySend;
 use crate::rollout::{eval_episode_seed, train_episode_seed};
 
 /// Version of the protocol; bump on any change of meaning or layout.
-pub const PROTOCOL_VERSION: u32 = 1;
+pub const PROTOCOL_VERSION: u32 = 2;
 /// Most hierarchy levels a message can describe.
 pub const MAX_LEVELS: usize = 8;
 /// Most environment slots one simulator process can host.
@@ -68,7 +68,7 @@ impl Phase {
 /// `j % episodes_per_set`, with seed [`ParamsHeader::episode_seed`].
 #[derive(Clone, Copy, Debug, ZeroCopySend)]
 #[repr(C)]
-#[type_name("fgrl.v1.ParamsHeader")]
+#[type_name("fgrl.ParamsHeader")]
 pub struct ParamsHeader {
     /// [`PROTOCOL_VERSION`].
     pub version: u32,
@@ -92,6 +92,9 @@ pub struct ParamsHeader {
     pub num_levels: u32,
     /// Parameter count of each level.
     pub level_sizes: [u32; MAX_LEVELS],
+    /// Random id of the trainer process that sent the batch (a restarted
+    /// trainer has a new one; the policy then drops the old batch).
+    pub trainer_session: u64,
 }
 
 impl Default for ParamsHeader {
@@ -108,6 +111,7 @@ impl Default for ParamsHeader {
             common_seeds: 0,
             num_levels: 0,
             level_sizes: [0; MAX_LEVELS],
+            trainer_session: 0,
         }
     }
 }
@@ -119,6 +123,12 @@ impl ParamsHeader {
             .iter()
             .map(|&n| n as usize)
             .sum()
+    }
+    /// True when `other` is the same batch (a resend).
+    pub fn same_batch(&self, other: &ParamsHeader) -> bool {
+        self.trainer_session == other.trainer_session
+            && self.generation == other.generation
+            && self.phase == other.phase
     }
     /// Episode jobs in the batch.
     pub fn num_jobs(&self) -> usize {
@@ -164,7 +174,7 @@ pub mod slot_kind {
 /// Which episode a slot is running: echoed from command to report.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, ZeroCopySend)]
 #[repr(C)]
-#[type_name("fgrl.v1.EpisodeTag")]
+#[type_name("fgrl.EpisodeTag")]
 pub struct EpisodeTag {
     /// Generation index.
     pub generation: u64,
@@ -181,7 +191,7 @@ pub struct EpisodeTag {
 /// policy → simulator: what one slot does.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, ZeroCopySend)]
 #[repr(C)]
-#[type_name("fgrl.v1.SlotCommand")]
+#[type_name("fgrl.SlotCommand")]
 pub struct SlotCommand {
     /// [`slot_kind`].
     pub kind: u32,
@@ -196,7 +206,7 @@ pub struct SlotCommand {
 /// simulator → policy: what one slot did.
 #[derive(Clone, Copy, Debug, Default, PartialEq, ZeroCopySend)]
 #[repr(C)]
-#[type_name("fgrl.v1.SlotReport")]
+#[type_name("fgrl.SlotReport")]
 pub struct SlotReport {
     /// [`slot_kind`] of the command that was carried out.
     pub kind: u32,
@@ -217,7 +227,7 @@ pub struct SlotReport {
 /// simulator → policy: header of one observation batch for all slots.
 #[derive(Clone, Copy, Debug, ZeroCopySend)]
 #[repr(C)]
-#[type_name("fgrl.v1.ObsHeader")]
+#[type_name("fgrl.ObsHeader")]
 pub struct ObsHeader {
     /// [`PROTOCOL_VERSION`].
     pub version: u32,
@@ -263,7 +273,7 @@ pub mod control {
 /// policy → simulator: header of one action batch for all slots.
 #[derive(Clone, Copy, Debug, ZeroCopySend)]
 #[repr(C)]
-#[type_name("fgrl.v1.ActHeader")]
+#[type_name("fgrl.ActHeader")]
 pub struct ActHeader {
     /// [`PROTOCOL_VERSION`].
     pub version: u32,
@@ -310,10 +320,21 @@ impl Default for ActHeader {
     }
 }
 
-/// policy → trainer: header of the returns of one phase of one generation.
+/// What a `returns` sample is ([`ReturnsHeader::kind`]).
+pub mod returns_kind {
+    /// The returns of a finished batch (payload: one [`super::EpisodeReturn`] per job).
+    pub const RETURNS: u32 = 0;
+    /// The policy is up: sent when it starts, every liveness tick while it
+    /// has no batch, and when it accepts one (`has_batch` = 1, naming the
+    /// batch in `trainer_session` / `generation` / `phase`). Empty payload.
+    pub const HELLO: u32 = 1;
+}
+
+/// policy → trainer: header of the returns of one phase of one generation,
+/// or a hello ([`returns_kind`]).
 #[derive(Clone, Copy, Debug, ZeroCopySend)]
 #[repr(C)]
-#[type_name("fgrl.v1.ReturnsHeader")]
+#[type_name("fgrl.ReturnsHeader")]
 pub struct ReturnsHeader {
     /// [`PROTOCOL_VERSION`].
     pub version: u32,
@@ -329,6 +350,14 @@ pub struct ReturnsHeader {
     pub num_levels: u32,
     /// Episodes in the payload (all jobs of the batch, in job order).
     pub num_episodes: u32,
+    /// [`returns_kind`].
+    pub kind: u32,
+    /// 1 when the policy holds the batch named by `trainer_session`, `generation`, `phase`.
+    pub has_batch: u32,
+    /// Random id of the policy process (a restarted policy has a new one).
+    pub policy_session: u64,
+    /// The trainer session of the batch these returns (or this hello) are about.
+    pub trainer_session: u64,
 }
 
 impl Default for ReturnsHeader {
@@ -341,6 +370,10 @@ impl Default for ReturnsHeader {
             sent_ns: 0,
             num_levels: 0,
             num_episodes: 0,
+            kind: returns_kind::RETURNS,
+            has_batch: 0,
+            policy_session: 0,
+            trainer_session: 0,
         }
     }
 }
@@ -348,7 +381,7 @@ impl Default for ReturnsHeader {
 /// policy → trainer: the per-level returns of one episode of one candidate.
 #[derive(Clone, Copy, Debug, Default, PartialEq, ZeroCopySend)]
 #[repr(C)]
-#[type_name("fgrl.v1.EpisodeReturn")]
+#[type_name("fgrl.EpisodeReturn")]
 pub struct EpisodeReturn {
     /// Generation, phase, parameter set (candidate) and episode.
     pub tag: EpisodeTag,
@@ -364,6 +397,171 @@ pub struct EpisodeReturn {
     pub reserved: u32,
     /// Return of each level (index 0 = workers).
     pub returns: [f64; MAX_LEVELS],
+}
+
+// ---------------------------------------------------------------- joining
+
+/// [`JoinRequest::seat`] of a simulator that takes any free external seat.
+pub const ANY_SEAT: u32 = u32::MAX;
+/// Simulators that may wait on the `join` channel at once.
+pub const JOIN_PORTS: usize = 80;
+/// Longest simulator name and morphology name in a [`JoinRequest`], bytes.
+pub const NAME_LEN: usize = 64;
+
+/// Flags of a [`JoinRequest`].
+pub mod join_flags {
+    /// Started by `fgrl launch` (which restarts it when it dies); the policy
+    /// may SIGKILL such a simulator when it hangs.
+    pub const MANAGED: u32 = 1;
+}
+
+/// Answers of a [`JoinReply`].
+pub mod join_status {
+    /// The simulator has a seat: open the session channels.
+    pub const ACCEPTED: u32 = 0;
+    /// The simulator cannot serve this run; the payload says why.
+    pub const REFUSED: u32 = 1;
+}
+
+/// simulator → policy on the `join` channel: "I want to serve this run; this
+/// is my agent." The payload holds the agent's undirected edges as
+/// `2 × num_edges` `u32` node indices (`i0, j0, i1, j1, …`).
+///
+/// The layouts of [`JoinRequest`] and [`JoinReply`] are frozen: they never
+/// change between protocol versions (later versions may only give meaning to
+/// reserved fields), so a simulator of any version can always be told, in
+/// words, that its version differs.
+#[derive(Clone, Copy, Debug, ZeroCopySend)]
+#[repr(C)]
+#[type_name("fgrl.JoinRequest")]
+pub struct JoinRequest {
+    /// The simulator's [`PROTOCOL_VERSION`].
+    pub version: u32,
+    /// [`join_flags`].
+    pub flags: u32,
+    /// The simulator's [`LAYOUT_FINGERPRINT`].
+    pub fingerprint: u64,
+    /// Random number chosen by the simulator, echoed by the reply.
+    pub nonce: u64,
+    /// Process id of the simulator (0 when not known).
+    pub pid: u32,
+    /// The seat asked for ([`ANY_SEAT`] for any free external seat).
+    pub seat: u32,
+    /// Environment slots the simulator hosts (1 to [`MAX_SLOTS`]).
+    pub num_slots: u32,
+    /// Nodes (limbs) of the agent.
+    pub num_nodes: u32,
+    /// Observation values per node.
+    pub obs_dim: u32,
+    /// Action values per node.
+    pub action_dim: u32,
+    /// Static feature values per node, included in `obs_dim`.
+    pub feature_dim: u32,
+    /// Undirected edges in the payload.
+    pub num_edges: u32,
+    /// Episode step limit (0: not declared).
+    pub max_steps: u32,
+    /// Zero.
+    pub reserved: u32,
+    /// The simulator's name for messages (UTF-8, zero-padded).
+    pub name: [u8; NAME_LEN],
+    /// A morphology the agent follows, e.g. `walker_7_main` (UTF-8,
+    /// zero-padded; empty when not declared).
+    pub morphology: [u8; NAME_LEN],
+}
+
+impl Default for JoinRequest {
+    fn default() -> Self {
+        JoinRequest {
+            version: PROTOCOL_VERSION,
+            flags: 0,
+            fingerprint: LAYOUT_FINGERPRINT,
+            nonce: 0,
+            pid: 0,
+            seat: ANY_SEAT,
+            num_slots: 0,
+            num_nodes: 0,
+            obs_dim: 0,
+            action_dim: 0,
+            feature_dim: 0,
+            num_edges: 0,
+            max_steps: 0,
+            reserved: 0,
+            name: [0; NAME_LEN],
+            morphology: [0; NAME_LEN],
+        }
+    }
+}
+
+/// policy → simulators on the `join/reply` channel: the answer to the
+/// [`JoinRequest`] with the same `nonce`. The payload is a UTF-8 message
+/// (why a request was refused; empty when accepted).
+#[derive(Clone, Copy, Debug, ZeroCopySend)]
+#[repr(C)]
+#[type_name("fgrl.JoinReply")]
+pub struct JoinReply {
+    /// The policy's [`PROTOCOL_VERSION`].
+    pub version: u32,
+    /// [`join_status`].
+    pub status: u32,
+    /// The policy's [`LAYOUT_FINGERPRINT`].
+    pub fingerprint: u64,
+    /// The request's nonce.
+    pub nonce: u64,
+    /// The session: names the simulator's channels (see [`session_channel`]).
+    pub session: u64,
+    /// The seat given.
+    pub seat: u32,
+    /// Slots the policy will use (the request's `num_slots`).
+    pub num_slots: u32,
+    /// How long the policy waits for an answer to an action batch, ms.
+    pub step_timeout_ms: u32,
+    /// Zero.
+    pub reserved: u32,
+}
+
+impl Default for JoinReply {
+    fn default() -> Self {
+        JoinReply {
+            version: PROTOCOL_VERSION,
+            status: join_status::REFUSED,
+            fingerprint: LAYOUT_FINGERPRINT,
+            nonce: 0,
+            session: 0,
+            seat: 0,
+            num_slots: 0,
+            step_timeout_ms: 0,
+            reserved: 0,
+        }
+    }
+}
+
+/// Name of a session channel (`"obs"` or `"act"`) of a seat:
+/// `sim<seat>/<session as 16 hex digits>/<what>`.
+pub fn session_channel(seat: u32, session: u64, what: &str) -> String {
+    format!("sim{seat}/{session:016x}/{what}")
+}
+
+/// Writes `s` into a zero-padded name field, cut at a character boundary.
+pub fn put_name(field: &mut [u8; NAME_LEN], s: &str) {
+    *field = [0; NAME_LEN];
+    let mut n = s.len().min(NAME_LEN);
+    while !s.is_char_boundary(n) {
+        n -= 1;
+    }
+    field[..n].copy_from_slice(&s.as_bytes()[..n]);
+}
+
+/// Reads a zero-padded name field.
+pub fn get_name(field: &[u8; NAME_LEN]) -> String {
+    let n = field.iter().position(|&b| b == 0).unwrap_or(NAME_LEN);
+    String::from_utf8_lossy(&field[..n]).into_owned()
+}
+
+/// A random 64-bit id (sessions and nonces), never 0.
+pub fn random_id() -> u64 {
+    use rand::RngCore;
+    rand::rng().next_u64().max(1)
 }
 
 /// Monotonic clock shared by all processes of the machine (`CLOCK_MONOTONIC`), ns.
@@ -415,7 +613,7 @@ macro_rules! layout {
 /// alignment and field offsets of every payload type.
 pub const LAYOUT_FINGERPRINT: u64 = {
     let p = layout!(ParamsHeader; version, phase, fingerprint, generation, run_seed, sent_ns,
-        num_sets, episodes_per_set, common_seeds, num_levels, level_sizes);
+        num_sets, episodes_per_set, common_seeds, num_levels, level_sizes, trainer_session);
     let t = layout!(EpisodeTag; generation, phase, set, episode, reserved);
     let c = layout!(SlotCommand; kind, reserved, seed, tag);
     let r = layout!(SlotReport; kind, flags, reward, success, nmi, reserved, tag);
@@ -424,10 +622,15 @@ pub const LAYOUT_FINGERPRINT: u64 = {
     let a = layout!(ActHeader; version, sim_id, fingerprint, step, obs_sent_ns, policy_recv_ns,
         policy_done_ns, control, action_len, num_slots, reserved, slots);
     let h = layout!(ReturnsHeader; version, phase, fingerprint, generation, sent_ns, num_levels,
-        num_episodes);
+        num_episodes, kind, has_batch, policy_session, trainer_session);
     let e = layout!(EpisodeReturn; tag, steps, flags, success, nmi, reserved, returns);
+    let jq = layout!(JoinRequest; version, flags, fingerprint, nonce, pid, seat, num_slots,
+        num_nodes, obs_dim, action_dim, feature_dim, num_edges, max_steps, reserved, name,
+        morphology);
+    let jr = layout!(JoinReply; version, status, fingerprint, nonce, session, seat, num_slots,
+        step_timeout_ms, reserved);
     let head = [PROTOCOL_VERSION as usize, MAX_LEVELS, MAX_SLOTS];
-    let parts: [&[usize]; 9] = [&head, &p, &t, &c, &r, &o, &a, &h, &e];
+    let parts: [&[usize]; 11] = [&head, &p, &t, &c, &r, &o, &a, &h, &e, &jq, &jr];
     let mut acc = 0u64;
     let mut i = 0;
     while i < parts.len() {
@@ -457,11 +660,11 @@ mod tests {
         assert_eq!(
             names,
             [
-                "fgrl.v1.ParamsHeader",
-                "fgrl.v1.ObsHeader",
-                "fgrl.v1.ActHeader",
-                "fgrl.v1.ReturnsHeader",
-                "fgrl.v1.EpisodeReturn",
+                "fgrl.ParamsHeader",
+                "fgrl.ObsHeader",
+                "fgrl.ActHeader",
+                "fgrl.ReturnsHeader",
+                "fgrl.EpisodeReturn",
             ]
         );
         // No implicit padding in the types external code mirrors.
@@ -469,6 +672,13 @@ mod tests {
         assert_eq!(core::mem::size_of::<SlotCommand>(), 40);
         assert_eq!(core::mem::size_of::<SlotReport>(), 48);
         assert_eq!(core::mem::size_of::<EpisodeReturn>(), 48 + 8 * MAX_LEVELS);
+        assert_eq!(core::mem::size_of::<JoinRequest>(), 64 + 2 * NAME_LEN);
+        assert_eq!(core::mem::size_of::<JoinReply>(), 48);
+        assert_eq!(core::mem::size_of::<ReturnsHeader>(), 64);
+        assert_eq!(core::mem::size_of::<ParamsHeader>(), 96);
+        let mut n = [0u8; NAME_LEN];
+        put_name(&mut n, "walker_7_main");
+        assert_eq!(get_name(&n), "walker_7_main");
         assert_ne!(LAYOUT_FINGERPRINT, 0);
         assert!(check_peer("x", PROTOCOL_VERSION, LAYOUT_FINGERPRINT).is_ok());
         assert!(check_peer("x", PROTOCOL_VERSION + 1, LAYOUT_FINGERPRINT).is_err());
