@@ -198,6 +198,18 @@ struct Running {
     status: Option<ExitStatus>,
     /// When it was (re)started after dying, within the restart window.
     restarts: VecDeque<Instant>,
+    /// It died and is started again at this time.
+    restart_at: Option<Instant>,
+}
+
+/// The pause before restarting a process that died: none for the first
+/// death within the window, then 0.5 s, doubling up to 5 s (so a process
+/// that dies at once is not restarted in a tight loop).
+pub fn restart_delay(deaths_in_window: usize) -> Duration {
+    match deaths_in_window {
+        0 | 1 => Duration::ZERO,
+        k => Duration::from_millis(500u64 << (k - 2).min(4)).min(Duration::from_secs(5)),
+    }
 }
 
 fn describe(status: &ExitStatus) -> String {
@@ -379,6 +391,7 @@ fn supervise(plan: &LaunchPlan, stop: Arc<AtomicBool>) -> Result<bool, LaunchErr
                 child,
                 status: None,
                 restarts: VecDeque::new(),
+                restart_at: None,
             }),
             Err(e) => {
                 terminate(&mut children);
@@ -421,10 +434,26 @@ fn supervise(plan: &LaunchPlan, stop: Arc<AtomicBool>) -> Result<bool, LaunchErr
             let Some(status) = children[k].status else {
                 continue;
             };
-            if status.success() && children[k].role != Role::Trainer {
+            let role = children[k].role;
+            if let Some(at) = children[k].restart_at {
+                if Instant::now() >= at {
+                    match spawn(plan, &exe, role, true) {
+                        Ok(child) => {
+                            children[k].child = child;
+                            children[k].status = None;
+                            children[k].restart_at = None;
+                        }
+                        Err(e) => {
+                            terminate(&mut children);
+                            return Err(e);
+                        }
+                    }
+                }
+                continue;
+            }
+            if status.success() && role != Role::Trainer {
                 continue; // stopped when told to (the run is ending)
             }
-            let role = children[k].role;
             let now = Instant::now();
             let restarts = &mut children[k].restarts;
             while restarts.front().is_some_and(|t| now - *t > window) {
@@ -449,22 +478,19 @@ fn supervise(plan: &LaunchPlan, stop: Arc<AtomicBool>) -> Result<bool, LaunchErr
             }
             restarts.push_back(now);
             let n = restarts.len();
+            let delay = restart_delay(n);
+            let when = if delay.is_zero() {
+                String::new()
+            } else {
+                format!(" in {:.1} s", delay.as_secs_f64())
+            };
             log.note(&format!(
-                "{role} died ({}); starting it again (restart {n} of at most {} within {:.0} s)",
+                "{role} died ({}); starting it again{when} (restart {n} of at most {} within {:.0} s)",
                 describe(&status),
                 plan.graph.max_restarts,
                 window.as_secs_f64()
             ));
-            match spawn(plan, &exe, role, true) {
-                Ok(child) => {
-                    children[k].child = child;
-                    children[k].status = None;
-                }
-                Err(e) => {
-                    terminate(&mut children);
-                    return Err(e);
-                }
-            }
+            children[k].restart_at = Some(now + delay);
         }
         std::thread::sleep(Duration::from_millis(20));
     }

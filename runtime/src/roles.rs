@@ -998,6 +998,7 @@ impl IpcRunner {
         let mut sent_at = Instant::now();
         let mut acked_by: Option<u64> = None;
         let mut policy_missing: Option<Instant> = None;
+        let mut policy_lost = false;
         loop {
             while let Some(sample) = self.returns_rx.try_receive()? {
                 let recv_ns = now_ns();
@@ -1061,6 +1062,19 @@ impl IpcRunner {
                     .collect();
             }
             if acked_by.is_none() && sent_at.elapsed() > ACK_TIMEOUT && self.params_tx.connected() {
+                if std::mem::take(&mut policy_lost) {
+                    eprintln!(
+                        "fgrl trainer: the policy process was restarted; sending generation {} again",
+                        h.generation
+                    );
+                } else {
+                    eprintln!(
+                        "fgrl trainer: no policy process acknowledged generation {} within {:.0} s; sending generation {} again",
+                        h.generation,
+                        ACK_TIMEOUT.as_secs_f64(),
+                        h.generation
+                    );
+                }
                 self.send_batch(batch, &mut h)?;
                 sent_at = Instant::now();
             }
@@ -1075,6 +1089,7 @@ impl IpcRunner {
                     policy_missing = None;
                 } else {
                     acked_by = None;
+                    policy_lost = true;
                     let t = *policy_missing.get_or_insert_with(Instant::now);
                     if t.elapsed() > STARTUP_TIMEOUT {
                         return Err(IpcError::PeerGone(format!(

@@ -136,6 +136,10 @@ pub fn remove_run_files(run_id: &str) -> Result<usize, IpcError> {
     let shm = std::path::PathBuf::from("/dev/shm");
     let prefix = format!("fgrl_{run_id}_");
     let ours = |rest: &str| {
+        // A node's details file, in the node's own folder.
+        if rest == "node.details" {
+            return true;
+        }
         let n = rest
             .bytes()
             .take_while(|b| b.is_ascii_digit() || (b'a'..=b'f').contains(b))
@@ -162,6 +166,10 @@ pub fn remove_run_files(run_id: &str) -> Result<usize, IpcError> {
                 && std::fs::remove_file(e.path()).is_ok()
             {
                 removed += 1;
+                if d != shm {
+                    // The folder of a node of this run, now empty (fails otherwise).
+                    let _ = std::fs::remove_dir(&d);
+                }
             }
         }
     }

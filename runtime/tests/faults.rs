@@ -1,0 +1,357 @@
+//! Crash tolerance of `fgrl launch`, with real processes killed by signals:
+//! a simulator killed mid-generation, a hung simulator, a killed policy, a
+//! killed trainer. Each run must finish with exactly the figures of an
+//! uninterrupted in-process `fgrl train` of the same config and seed (every
+//! episode of a lost simulator runs again from its seed, so no candidate is
+//! scored from a partial or missing episode, and no generation is lost or
+//! repeated). A simulator that dies at every start makes the run stop after
+//! the restart limit, with its checkpoint intact.
+
+use std::fs::File;
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+use std::time::{Duration, Instant};
+
+const FGRL: &str = env!("CARGO_BIN_EXE_fgrl");
+
+fn config() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("../configs/clustering/fgnn.toml")
+}
+
+/// Clustering FGNN, population 16, 2 episodes per candidate, 5 generations,
+/// on 2 simulators × 4 slots.
+fn sets(seed: u64) -> Vec<String> {
+    [
+        "run.generations=5",
+        "optimizer.population=16",
+        "run.episodes_per_candidate=2",
+        "run.eval_episodes=8",
+        "run.threads=1",
+        "run.checkpoint_every=2",
+        "processes.sim.count=2",
+        "processes.sim.slots=4",
+        "processes.policy.threads=1",
+    ]
+    .iter()
+    .map(|s| s.to_string())
+    .chain([format!("run.seed={seed}")])
+    .collect()
+}
+
+fn fgrl(sub: &str, sets: &[String], extra: &[&str]) -> Command {
+    let mut c = Command::new(FGRL);
+    c.arg(sub).arg(config());
+    for s in sets {
+        c.arg("--set").arg(s);
+    }
+    c.args(extra).stdin(Stdio::null());
+    c
+}
+
+/// metrics.csv without the wall-time columns.
+fn figures(dir: &Path) -> Vec<Vec<String>> {
+    let text = std::fs::read_to_string(dir.join("metrics.csv")).unwrap();
+    let mut lines = text.lines();
+    let header: Vec<&str> = lines.next().unwrap().split(',').collect();
+    let keep: Vec<usize> = (0..header.len())
+        .filter(|&i| !header[i].ends_with("_seconds"))
+        .collect();
+    std::iter::once(header.join(","))
+        .chain(lines.map(String::from))
+        .map(|l| {
+            let v: Vec<&str> = l.split(',').collect();
+            keep.iter().map(|&i| v[i].to_string()).collect()
+        })
+        .collect()
+}
+
+fn reference(tmp: &Path, seed: u64) -> Vec<Vec<String>> {
+    let dir = tmp.join("train");
+    let o = fgrl(
+        "train",
+        &sets(seed),
+        &["--quiet", "--out", dir.to_str().unwrap()],
+    )
+    .output()
+    .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let f = figures(&dir);
+    assert_eq!(f.len(), 6, "header + 5 generations");
+    f
+}
+
+/// A launched run with its stderr in a file.
+struct Launched {
+    child: Child,
+    run_id: String,
+    dir: PathBuf,
+    err: PathBuf,
+}
+
+fn launch(tmp: &Path, name: &str, sets: &[String]) -> Launched {
+    let run_id = format!("fault-{name}-{}", std::process::id());
+    let dir = tmp.join(name);
+    let err = tmp.join(format!("{name}.stderr"));
+    let child = fgrl(
+        "launch",
+        sets,
+        &[
+            "--quiet",
+            "--run-id",
+            &run_id,
+            "--out",
+            dir.to_str().unwrap(),
+        ],
+    )
+    .stdout(Stdio::null())
+    .stderr(File::create(&err).unwrap())
+    .spawn()
+    .unwrap();
+    Launched {
+        child,
+        run_id,
+        dir,
+        err,
+    }
+}
+
+impl Launched {
+    fn stderr(&self) -> String {
+        std::fs::read_to_string(&self.err).unwrap_or_default()
+    }
+
+    /// Waits until `generations` rows are in metrics.csv.
+    fn wait_generations(&mut self, generations: usize) {
+        let t0 = Instant::now();
+        loop {
+            let rows = std::fs::read_to_string(self.dir.join("metrics.csv"))
+                .map_or(0, |t| t.lines().count().saturating_sub(1));
+            if rows >= generations {
+                return;
+            }
+            if let Ok(Some(s)) = self.child.try_wait() {
+                panic!("launch exited with {s} early:\n{}", self.stderr());
+            }
+            assert!(
+                t0.elapsed() < Duration::from_secs(120),
+                "no generation {generations}:\n{}",
+                self.stderr()
+            );
+            std::thread::sleep(Duration::from_millis(10));
+        }
+    }
+
+    /// The pid of the launcher's child whose command line holds all of `words`.
+    fn child_pid(&self, words: &[&str]) -> u32 {
+        let me = self.child.id();
+        let t0 = Instant::now();
+        loop {
+            let list = std::fs::read_to_string(format!("/proc/{me}/task/{me}/children")).unwrap();
+            for pid in list.split_whitespace() {
+                let cmd = std::fs::read(format!("/proc/{pid}/cmdline")).unwrap_or_default();
+                let args: Vec<String> = cmd
+                    .split(|&b| b == 0)
+                    .map(|a| String::from_utf8_lossy(a).into_owned())
+                    .collect();
+                if words.iter().all(|w| args.iter().any(|a| a == w)) {
+                    return pid.parse().unwrap();
+                }
+            }
+            assert!(t0.elapsed() < Duration::from_secs(30), "no child {words:?}");
+            std::thread::sleep(Duration::from_millis(10));
+        }
+    }
+
+    fn signal(&self, words: &[&str], sig: i32) -> u32 {
+        let pid = self.child_pid(words);
+        // SAFETY: kill(2) on a child process of the launcher this test started.
+        assert_eq!(unsafe { libc::kill(pid as i32, sig) }, 0);
+        pid
+    }
+
+    /// Waits for the launcher to exit; its stderr.
+    fn finish(mut self, expect_success: bool) -> (String, PathBuf) {
+        let t0 = Instant::now();
+        let status = loop {
+            if let Some(s) = self.child.try_wait().unwrap() {
+                break s;
+            }
+            if t0.elapsed() > Duration::from_secs(180) {
+                self.child.kill().ok();
+                panic!("launch did not finish:\n{}", self.stderr());
+            }
+            std::thread::sleep(Duration::from_millis(20));
+        };
+        let err = self.stderr();
+        assert_eq!(status.success(), expect_success, "{status}:\n{err}");
+        assert_no_leftovers(&self.run_id);
+        (err, self.dir)
+    }
+}
+
+/// No file of the run is left in shared memory or in iceoryx2's folder.
+fn assert_no_leftovers(run_id: &str) {
+    let prefix = format!("fgrl_{run_id}_");
+    let mut left = Vec::new();
+    let mut dirs = vec![PathBuf::from("/dev/shm"), PathBuf::from("/tmp/iceoryx2")];
+    while let Some(d) = dirs.pop() {
+        for e in std::fs::read_dir(&d).into_iter().flatten().flatten() {
+            if e.file_type().is_ok_and(|t| t.is_dir()) {
+                dirs.push(e.path());
+            } else if e.file_name().to_string_lossy().starts_with(&prefix) {
+                left.push(e.path());
+            }
+        }
+    }
+    assert!(left.is_empty(), "left behind: {left:?}");
+    assert_eq!(fgrl_runtime::ipc::count_nodes(run_id).unwrap(), (0, 0));
+}
+
+/// Episodes the policy said it would run again after losing a simulator.
+fn rerun_episodes(err: &str) -> Vec<usize> {
+    err.lines()
+        .filter(|l| l.contains("lost simulator"))
+        .filter_map(|l| {
+            let (_, rest) = l.rsplit_once("; ")?;
+            rest.split_whitespace().next()?.parse().ok()
+        })
+        .collect()
+}
+
+fn launch_log(dir: &Path) -> String {
+    std::fs::read_to_string(dir.join("launch.log")).unwrap_or_default()
+}
+
+#[test]
+fn a_simulator_killed_mid_generation_is_replaced_and_its_episodes_run_again() {
+    let tmp = tempfile::tempdir().unwrap();
+    let want = reference(tmp.path(), 11);
+    let mut run = launch(tmp.path(), "sim", &sets(11));
+    run.wait_generations(1);
+    run.signal(&["sim", "--index", "0"], libc::SIGKILL);
+    run.wait_generations(3);
+    run.signal(&["sim", "--index", "1"], libc::SIGKILL);
+    let (err, dir) = run.finish(true);
+    let log = launch_log(&dir);
+    assert!(
+        log.contains("sim 0 died (signal 9 (SIGKILL)); starting it again")
+            && log.contains("sim 1 died (signal 9 (SIGKILL)); starting it again"),
+        "{log}"
+    );
+    let again = rerun_episodes(&err);
+    assert_eq!(again.len(), 2, "two simulators lost:\n{err}");
+    assert!(
+        again.iter().all(|&n| n > 0),
+        "killed mid-generation, so some episodes ran again:\n{err}"
+    );
+    assert_eq!(
+        figures(&dir),
+        want,
+        "the same figures as without the crashes"
+    );
+}
+
+#[test]
+fn a_hung_simulator_is_found_by_the_timeout_killed_and_replaced() {
+    let tmp = tempfile::tempdir().unwrap();
+    let want = reference(tmp.path(), 12);
+    let mut s = sets(12);
+    s.push("processes.sim.timeout=1.5".into());
+    let mut run = launch(tmp.path(), "hung", &s);
+    run.wait_generations(1);
+    let t_stop = Instant::now();
+    run.signal(&["sim", "--index", "1"], libc::SIGSTOP);
+    run.wait_generations(2);
+    assert!(t_stop.elapsed() >= Duration::from_millis(1400));
+    let (err, dir) = run.finish(true);
+    assert!(
+        err.contains("no answer within 1.5 s (processes.sim.timeout)"),
+        "{err}"
+    );
+    assert!(
+        launch_log(&dir).contains("sim 1 died (signal 9 (SIGKILL)); starting it again"),
+        "the policy killed it, the launcher replaced it:\n{}",
+        launch_log(&dir)
+    );
+    assert_eq!(figures(&dir), want);
+}
+
+#[test]
+fn a_killed_policy_is_restarted_and_sent_the_current_parameters() {
+    let tmp = tempfile::tempdir().unwrap();
+    let want = reference(tmp.path(), 13);
+    let mut run = launch(tmp.path(), "policy", &sets(13));
+    run.wait_generations(2);
+    run.signal(&["policy"], libc::SIGKILL);
+    let (err, dir) = run.finish(true);
+    assert!(
+        launch_log(&dir).contains("policy died (signal 9 (SIGKILL)); starting it again"),
+        "{}",
+        launch_log(&dir)
+    );
+    assert!(
+        err.contains("fgrl trainer: the policy process was restarted; sending generation")
+            || err.contains("fgrl trainer: no policy process acknowledged generation"),
+        "{err}"
+    );
+    assert_eq!(figures(&dir), want);
+}
+
+#[test]
+fn a_killed_trainer_resumes_from_its_checkpoint() {
+    let tmp = tempfile::tempdir().unwrap();
+    let want = reference(tmp.path(), 14);
+    let mut run = launch(tmp.path(), "trainer", &sets(14));
+    run.wait_generations(3);
+    run.signal(&["trainer"], libc::SIGKILL);
+    let (_err, dir) = run.finish(true);
+    assert!(
+        launch_log(&dir).contains("trainer died (signal 9 (SIGKILL)); starting it again"),
+        "{}",
+        launch_log(&dir)
+    );
+    assert_eq!(figures(&dir), want, "resumed, every generation once");
+    let status = std::fs::read_to_string(dir.join("run.json")).unwrap();
+    assert!(status.contains("finished"), "{status}");
+}
+
+#[test]
+fn a_simulator_that_dies_at_every_start_stops_the_run_with_its_checkpoint() {
+    let tmp = tempfile::tempdir().unwrap();
+    let mut s = sets(15);
+    s.extend(
+        [
+            "run.generations=200",
+            "processes.external.count=1",
+            "processes.external.command=[\"sh\", \"-c\", \"sleep 1; exit 3\"]",
+            "processes.max_restarts=2",
+        ]
+        .map(String::from),
+    );
+    let run = launch(tmp.path(), "crashing", &s);
+    let (err, dir) = run.finish(false);
+    assert!(
+        err.contains("external simulator 0 died 3 times within 60 s (last: exit code 3)")
+            && err.contains("fgrl launch --resume"),
+        "{err}"
+    );
+    let status = std::fs::read_to_string(dir.join("run.json")).unwrap();
+    assert!(status.contains("interrupted"), "{status}");
+    let done = figures(&dir).len() - 1;
+    assert!(done < 200, "stopped early");
+    // The checkpoint is whole: the run continues from it in-process.
+    let target = (done + 1).to_string();
+    let o = Command::new(FGRL)
+        .args([
+            "resume",
+            dir.to_str().unwrap(),
+            "--quiet",
+            "--generations",
+            &target,
+        ])
+        .stdin(Stdio::null())
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    assert_eq!(figures(&dir).len() - 1, done + 1);
+}
