@@ -77,8 +77,9 @@ pub fn run_suite(name: &str, opts: &ClusteringBench) -> anyhow::Result<()> {
         "cmaes" => cmaes_suite(opts, &mut log)?,
         "mujoco" => crate::bench_mujoco::mujoco_suite(opts, &mut log)?,
         "runtime" => crate::bench_runtime::runtime_suite(opts, &mut log)?,
+        "faults" => crate::bench_faults::faults_suite(opts, &mut log)?,
         other => anyhow::bail!(
-            "unknown bench suite `{other}` (known: clustering, cmaes, mujoco, runtime)"
+            "unknown bench suite `{other}` (known: clustering, cmaes, mujoco, runtime, faults)"
         ),
     }
     log.write(opts.out)?;

@@ -11,6 +11,7 @@
 //! passed here (observation and action batches, parameter vectors, returns).
 
 pub mod bench;
+pub mod bench_faults;
 pub mod bench_mujoco;
 pub mod bench_runtime;
 pub mod cli;

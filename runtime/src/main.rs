@@ -94,7 +94,7 @@ enum Command {
         #[arg(long)]
         run_id: String,
     },
-    /// Run a benchmark suite (clustering, cmaes, mujoco, runtime) and write JSON lines.
+    /// Run a benchmark suite (clustering, cmaes, mujoco, runtime, faults) and write JSON lines.
     Bench {
         /// Suite name.
         suite: String,
@@ -261,6 +261,7 @@ fn run_command(command: Command) -> Result<()> {
                 PathBuf::from(match suite.as_str() {
                     "mujoco" => "configs",
                     "runtime" => "configs/launch/walker-fgnn.toml",
+                    "faults" => "configs/launch/clustering-fgnn.toml",
                     _ => "configs/clustering/fgnn.toml",
                 })
             });

@@ -776,7 +776,7 @@ fn policy_loop(run_id: &str, config: &RunConfig, prof: &mut Profiler) -> Result<
                     lost.push((li, e, true));
                 }
             }
-            lost.sort_by(|a, b| b.0.cmp(&a.0));
+            lost.sort_by_key(|l| std::cmp::Reverse(l.0));
             lost.dedup_by_key(|l| l.0);
             for (li, reason, kill) in lost.drain(..) {
                 drop_link(&mut links, li, &mut work, &reason, kill);

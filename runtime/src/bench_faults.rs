@@ -1,0 +1,264 @@
+//! `fgrl bench faults`: what a crash costs a run of `fgrl launch`.
+//!
+//! Launches the config (default `configs/launch/clustering-fgnn.toml`) twice
+//! with the same seed: once untouched, once while simulators
+//! ([`SIM_KILLS`], alternating between the two) and then the policy
+//! ([`POLICY_KILLS`]) are killed with SIGKILL, one kill every
+//! [`KILL_EVERY`]. From the supervisor's and the policy's stderr lines it
+//! times, per kill:
+//!
+//! * `faults.sim.detect_ms`: SIGKILL → the policy drops the simulator and
+//!   queues its unfinished episodes again;
+//! * `faults.sim.recover_ms`: SIGKILL → the replacement simulator has joined;
+//! * `faults.policy.recover_ms`: SIGKILL → the restarted policy has both
+//!   simulators back;
+//! * `faults.cost_per_kill_s`: extra wall time of the run per kill (median
+//!   times are reported; the run's figures are the same with and without
+//!   the kills, which the crash tests check).
+
+use std::fs::File;
+use std::path::Path;
+use std::process::{Child, Command, Stdio};
+use std::time::{Duration, Instant};
+
+use anyhow::{bail, Context};
+
+use crate::bench::{BenchLog, ClusteringBench};
+
+/// Simulator kills timed.
+pub const SIM_KILLS: usize = 6;
+/// Policy kills timed.
+pub const POLICY_KILLS: usize = 3;
+/// Time between kills.
+pub const KILL_EVERY: Duration = Duration::from_millis(2500);
+
+fn median(v: &mut [f64]) -> f64 {
+    if v.is_empty() {
+        return f64::NAN;
+    }
+    v.sort_by(|a, b| a.total_cmp(b));
+    v[v.len() / 2]
+}
+
+struct Watched {
+    child: Child,
+    err: std::path::PathBuf,
+    dir: std::path::PathBuf,
+}
+
+impl Watched {
+    fn text(&self) -> String {
+        std::fs::read_to_string(&self.err).unwrap_or_default()
+    }
+
+    /// Polls stderr (every 2 ms) until `done` holds for the lines after byte
+    /// `from`; the elapsed time since `t0`.
+    fn wait_for(
+        &mut self,
+        from: usize,
+        t0: Instant,
+        done: impl Fn(&str) -> bool,
+    ) -> anyhow::Result<Option<f64>> {
+        loop {
+            let t = self.text();
+            if done(t.get(from..).unwrap_or("")) {
+                return Ok(Some(t0.elapsed().as_secs_f64() * 1e3));
+            }
+            if self.child.try_wait()?.is_some() || t0.elapsed() > Duration::from_secs(60) {
+                return Ok(None);
+            }
+            std::thread::sleep(Duration::from_millis(2));
+        }
+    }
+
+    fn pid_of(&self, words: &[&str]) -> Option<u32> {
+        let me = self.child.id();
+        let list = std::fs::read_to_string(format!("/proc/{me}/task/{me}/children")).ok()?;
+        list.split_whitespace().find_map(|pid| {
+            let cmd = std::fs::read(format!("/proc/{pid}/cmdline")).ok()?;
+            let args: Vec<String> = cmd
+                .split(|&b| b == 0)
+                .map(|a| String::from_utf8_lossy(a).into_owned())
+                .collect();
+            words
+                .iter()
+                .all(|w| args.iter().any(|a| a == w))
+                .then(|| pid.parse().ok())
+                .flatten()
+        })
+    }
+
+    fn kill(&self, words: &[&str]) -> anyhow::Result<()> {
+        let pid = self
+            .pid_of(words)
+            .with_context(|| format!("no child {words:?}"))?;
+        // SAFETY: kill(2) on a child of the launcher this bench started.
+        if unsafe { libc::kill(pid as libc::pid_t, libc::SIGKILL) } != 0 {
+            bail!("kill {pid}: {}", std::io::Error::last_os_error());
+        }
+        Ok(())
+    }
+}
+
+fn launch(config: &Path, sets: &[String], dir: &Path, err: &Path) -> anyhow::Result<Watched> {
+    let mut c = Command::new(std::env::current_exe()?);
+    c.arg("launch")
+        .arg(config)
+        .arg("--quiet")
+        .arg("--out")
+        .arg(dir);
+    for s in sets {
+        c.arg("--set").arg(s);
+    }
+    let child = c
+        .stdin(Stdio::null())
+        .stdout(Stdio::null())
+        .stderr(File::create(err)?)
+        .spawn()?;
+    Ok(Watched {
+        child,
+        err: err.to_path_buf(),
+        dir: dir.to_path_buf(),
+    })
+}
+
+/// Runs the suite.
+pub fn faults_suite(opts: &ClusteringBench, log: &mut BenchLog) -> anyhow::Result<()> {
+    let tmp = tempfile::tempdir()?;
+    let kills = SIM_KILLS + POLICY_KILLS;
+    // Long enough for every kill, with room after the last one.
+    let span = KILL_EVERY.as_secs_f64() * (kills as f64 + 2.0);
+    let probe_sets = vec![
+        "run.generations=3".to_string(),
+        "processes.sim.count=2".into(),
+        "run.checkpoint_every=1000".into(),
+    ];
+    let probe = tmp.path().join("probe");
+    let mut w = launch(
+        opts.config,
+        &probe_sets,
+        &probe,
+        &tmp.path().join("probe.err"),
+    )?;
+    let t0 = Instant::now();
+    let st = w.child.wait()?;
+    if !st.success() {
+        bail!("fgrl launch {}: {st}\n{}", opts.config.display(), w.text());
+    }
+    let per_gen = t0.elapsed().as_secs_f64() / 3.0;
+    let generations = ((span / per_gen).ceil() as u64).max(10);
+    let sets = vec![
+        format!("run.generations={generations}"),
+        "processes.sim.count=2".into(),
+        "run.checkpoint_every=1000".into(),
+    ];
+
+    let mut base = launch(
+        opts.config,
+        &sets,
+        &tmp.path().join("base"),
+        &tmp.path().join("base.err"),
+    )?;
+    let t0 = Instant::now();
+    let st = base.child.wait()?;
+    let base_wall = t0.elapsed().as_secs_f64();
+    if !st.success() {
+        bail!("baseline launch: {st}\n{}", base.text());
+    }
+
+    let mut w = launch(
+        opts.config,
+        &sets,
+        &tmp.path().join("faulty"),
+        &tmp.path().join("faulty.err"),
+    )?;
+    let t_start = Instant::now();
+    w.wait_for(0, t_start, |t| t.matches("joined as seat").count() >= 2)?
+        .context("the simulators never joined")?;
+    let (mut detect, mut recover, mut policy_recover) = (vec![], vec![], vec![]);
+    for k in 0..kills {
+        std::thread::sleep(KILL_EVERY);
+        if w.child.try_wait()?.is_some() {
+            break;
+        }
+        let from = w.text().len();
+        let t0 = Instant::now();
+        if k < SIM_KILLS {
+            let i = (k % 2).to_string();
+            w.kill(&["sim", "--index", &i, "--managed"])?;
+            let seat = format!("joined as seat {i}");
+            if let Some(ms) = w.wait_for(from, t0, |t| t.contains("lost simulator"))? {
+                detect.push(ms);
+            }
+            if let Some(ms) = w.wait_for(from, t0, |t| t.contains(&seat))? {
+                recover.push(ms);
+            }
+        } else {
+            w.kill(&["policy"])?;
+            if let Some(ms) = w.wait_for(from, t0, |t| t.matches("joined as seat").count() >= 2)? {
+                policy_recover.push(ms);
+            }
+        }
+    }
+    let st = w.child.wait()?;
+    let faulty_wall = t_start.elapsed().as_secs_f64();
+    if !st.success() {
+        bail!("launch with kills: {st}\n{}", w.text());
+    }
+    let done = detect.len() + policy_recover.len();
+    let f = |d: &Path| std::fs::read_to_string(d.join(crate::train::files::METRICS));
+    let same = strip_wall(&f(&base.dir)?) == strip_wall(&f(&w.dir)?);
+    log.record(
+        "faults.generations",
+        generations as f64,
+        "generations per run",
+    );
+    log.record("faults.sim.kills", detect.len() as f64, "simulators killed");
+    log.record("faults.sim.detect_ms.median", median(&mut detect), "ms");
+    log.record("faults.sim.recover_ms.median", median(&mut recover), "ms");
+    log.record(
+        "faults.policy.kills",
+        policy_recover.len() as f64,
+        "policy processes killed",
+    );
+    log.record(
+        "faults.policy.recover_ms.median",
+        median(&mut policy_recover),
+        "ms (until both simulators are back)",
+    );
+    log.record("faults.base_wall_s", base_wall, "s");
+    log.record("faults.faulty_wall_s", faulty_wall, "s");
+    log.record(
+        "faults.cost_per_kill_s",
+        (faulty_wall - base_wall) / done.max(1) as f64,
+        "s of extra wall time per kill",
+    );
+    log.record(
+        "faults.same_figures",
+        if same { 1.0 } else { 0.0 },
+        "1 when the killed run's metrics equal the untouched run's",
+    );
+    Ok(())
+}
+
+/// metrics.csv without its wall-time columns.
+fn strip_wall(text: &str) -> Vec<String> {
+    let mut lines = text.lines();
+    let Some(h) = lines.next() else {
+        return vec![];
+    };
+    let header: Vec<&str> = h.split(',').collect();
+    let keep: Vec<usize> = (0..header.len())
+        .filter(|&i| !header[i].ends_with("_seconds"))
+        .collect();
+    std::iter::once(h)
+        .chain(lines)
+        .map(|l| {
+            let v: Vec<&str> = l.split(',').collect();
+            keep.iter()
+                .filter_map(|&i| v.get(i).copied())
+                .collect::<Vec<_>>()
+                .join(",")
+        })
+        .collect()
+}
