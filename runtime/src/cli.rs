@@ -56,9 +56,11 @@ pub struct SimArgs {
     /// Config overrides.
     #[arg(long = "set", value_name = "KEY=VALUE")]
     pub set: Vec<String>,
-    /// Which simulator this is (0-based, below processes.sim.count).
-    #[arg(long, default_value_t = 0)]
-    pub index: usize,
+    /// The seat of one of `fgrl launch`'s simulators (0-based, below
+    /// processes.sim.count); without it, the simulator takes any free seat
+    /// for simulators started by hand (processes.external.count).
+    #[arg(long)]
+    pub index: Option<usize>,
     /// Started by `fgrl launch`, which replaces it when it dies (the policy
     /// may then kill it when it hangs).
     #[arg(long)]
@@ -121,7 +123,10 @@ pub fn sim(a: SimArgs) -> Result<i32> {
     match run_sim(&a.run_id, &cfg, a.index, a.managed, a.profile_dir) {
         Ok(()) => Ok(0),
         Err(e) if stopped(&e) => Ok(130),
-        Err(e) => Err(e).with_context(|| format!("simulator {}", a.index)),
+        Err(e) => Err(e).with_context(|| match a.index {
+            Some(i) => format!("simulator {i}"),
+            None => "simulator".to_string(),
+        }),
     }
 }
 

@@ -99,19 +99,20 @@ fn protocol(e: String) -> IpcError {
 
 // ---------------------------------------------------------------- simulator
 
-/// Runs simulator `index` of the run (a seat of `processes.sim`) until the
-/// run is over; its latency counters go to `profile_dir` (see
+/// Runs a simulator of the config's environment until the run is over:
+/// seat `index` of `processes.sim` (`fgrl launch`'s), or with `None` any
+/// free external seat. Its latency counters go to `profile_dir` (see
 /// [`crate::profile`]) at checkpoints and when it stops. `managed`: started
 /// by `fgrl launch`, which restarts it when it dies.
 pub fn run_sim(
     run_id: &str,
     config: &RunConfig,
-    index: usize,
+    index: Option<usize>,
     managed: bool,
     profile_dir: Option<PathBuf>,
 ) -> Result<(), RoleError> {
     let graph = ProcessGraph::from_config(config)?;
-    if index >= graph.simulators {
+    if let Some(index) = index.filter(|&i| i >= graph.simulators) {
         return Err(RoleError::Invalid(format!(
             "--index {index}: processes.sim.count is {}",
             graph.simulators
@@ -125,15 +126,16 @@ pub fn run_sim(
         )));
     }
     let mut envs: Vec<_> = (0..graph.slots).map(|_| proto.instantiate()).collect();
-    let agent = AgentDecl::of_spec(&format!("fgrl sim {index}"), proto.spec());
+    let name = index.map_or("fgrl sim".to_string(), |i| format!("fgrl sim {i}"));
+    let agent = AgentDecl::of_spec(&name, proto.spec());
     let opts = ClientOptions {
-        seat: Some(index),
+        seat: index,
         managed,
         join_timeout: STARTUP_TIMEOUT,
         profile_every: config.run.checkpoint_every,
         ..ClientOptions::default()
     };
-    let mut prof = Profiler::new("sim", index, profile_dir);
+    let mut prof = Profiler::new("sim", index.unwrap_or(graph.simulators), profile_dir);
     let r = sim_client::serve(run_id, &mut envs, &agent, &opts, &mut prof);
     prof.write();
     r.map_err(|e| match e {
