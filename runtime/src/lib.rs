@@ -3,7 +3,12 @@
 //! Owns run configs ([`config`]), episodes ([`rollout`]: sim → policy → sim,
 //! per-level returns), the in-process training loop with its run folder
 //! ([`train`], [`metrics`]), evaluation trajectories ([`trajectory`]) and the
-//! benchmarks ([`bench`], [`bench_mujoco`]). The cargo feature `mujoco`
+//! benchmarks ([`bench`], [`bench_mujoco`], [`bench_runtime`],
+//! [`bench_faults`]). The multi-process runtime is [`ipc`] (the shared-memory
+//! data plane and the wire protocol), [`roles`] (the simulator, policy and
+//! trainer processes), [`launch`] (the supervisor) and [`sim_client`] (the
+//! simulator side of the protocol, for external simulators in Rust too, with
+//! [`external`] for the agent they declare). The cargo feature `mujoco`
 //! (default) adds the modular MuJoCo environments (`env.kind = "mujoco"`).
 //!
 //! The runtime is the only crate that knows all others; `sim`, `policy` and
