@@ -117,16 +117,35 @@ fn stopped(e: &crate::roles::RoleError) -> bool {
     e.is_stop()
 }
 
+/// Exit code of a role process that failed for a reason a restart does not
+/// fix (see [`crate::roles::RoleError::is_fatal`]); `fgrl launch` then stops
+/// the run instead of starting the process again.
+pub const FATAL_EXIT: i32 = 3;
+
+fn failed(e: crate::roles::RoleError, what: String) -> Result<i32> {
+    let fatal = e.is_fatal();
+    let e = anyhow::Error::new(e).context(what);
+    if fatal {
+        eprintln!("fgrl: error: {e:#}");
+        Ok(FATAL_EXIT)
+    } else {
+        Err(e)
+    }
+}
+
 /// `fgrl sim`: exit code.
 pub fn sim(a: SimArgs) -> Result<i32> {
     let cfg = RunConfig::load(&a.config, &a.set)?;
     match run_sim(&a.run_id, &cfg, a.index, a.managed, a.profile_dir) {
         Ok(()) => Ok(0),
         Err(e) if stopped(&e) => Ok(130),
-        Err(e) => Err(e).with_context(|| match a.index {
-            Some(i) => format!("simulator {i}"),
-            None => "simulator".to_string(),
-        }),
+        Err(e) => failed(
+            e,
+            match a.index {
+                Some(i) => format!("simulator {i}"),
+                None => "simulator".to_string(),
+            },
+        ),
     }
 }
 
@@ -136,7 +155,7 @@ pub fn policy(a: PolicyArgs) -> Result<i32> {
     match run_policy(&a.run_id, &cfg, a.profile_dir) {
         Ok(()) => Ok(0),
         Err(e) if stopped(&e) => Ok(130),
-        Err(e) => Err(e).context("policy"),
+        Err(e) => failed(e, "policy".into()),
     }
 }
 
@@ -193,7 +212,7 @@ pub fn trainer(a: TrainerArgs) -> Result<i32> {
     match finished {
         Ok(true) => Ok(0),
         Ok(false) => Ok(130),
-        Err(e) => Err(e).context("trainer"),
+        Err(e) => failed(e, "trainer".into()),
     }
 }
 
@@ -225,8 +244,16 @@ pub fn launch_cmd(a: LaunchArgs) -> Result<i32> {
     plan.generations = a.generations;
     plan.quiet = a.quiet;
     let g = &plan.graph;
+    let external = match (g.external_seats, &g.external_command) {
+        (0, _) => String::new(),
+        (n, Some(c)) => format!(", {n} external simulator(s) started as `{}`", c.join(" ")),
+        (n, None) => format!(
+            ", {n} seat(s) for simulators started by hand (`--run-id {}`)",
+            plan.run_id
+        ),
+    };
     eprintln!(
-        "fgrl launch: run {} in {}: {} simulator process(es) × {} slots, policy with {} thread(s), trainer",
+        "fgrl launch: run {} in {}: {} simulator process(es) × {} slots{external}, policy with {} thread(s), trainer",
         plan.run_id,
         plan.run_dir.display(),
         g.simulators,

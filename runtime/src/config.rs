@@ -191,6 +191,25 @@ impl RunConfig {
             }
             EnvConfig::External(_) => {}
         }
+        // Words of an external simulator command that name files next to the config.
+        if let Some(toml::Value::Array(words)) = self
+            .processes
+            .as_mut()
+            .and_then(|p| p.get_mut("external"))
+            .and_then(|e| e.as_table_mut())
+            .and_then(|e| e.get_mut("command"))
+        {
+            for w in words.iter_mut() {
+                if let toml::Value::String(word) = w {
+                    let p = PathBuf::from(&*word);
+                    // A bare program name (`python3`) is looked up in PATH.
+                    if p.is_relative() && word.contains('/') && base.join(&p).exists() {
+                        let abs = std::path::absolute(base.join(&p)).unwrap_or(base.join(&p));
+                        *word = abs.to_string_lossy().into_owned();
+                    }
+                }
+            }
+        }
     }
 
     /// Checks cross-field rules; the message names the field.

@@ -181,6 +181,14 @@ impl ExternalConfig {
     }
 }
 
+/// 0 for continuous actions, `n` for one choice among `n`.
+fn choices(spec: &EnvSpec) -> usize {
+    match spec.action_space {
+        ActionSpace::Continuous { .. } => 0,
+        ActionSpace::Discrete { n } => n,
+    }
+}
+
 /// The agent a simulator declares when it joins a run.
 #[derive(Clone, Debug, PartialEq)]
 pub struct AgentDecl {
@@ -194,6 +202,8 @@ pub struct AgentDecl {
     pub action_dim: usize,
     /// Static feature values per node.
     pub feature_dim: usize,
+    /// 0 for continuous actions; `n` for one choice among `n` per node.
+    pub action_choices: usize,
     /// Undirected edges (empty when `morphology` names the agent).
     pub edges: Vec<(usize, usize)>,
     /// Episode step limit (0: not declared).
@@ -211,6 +221,7 @@ impl AgentDecl {
             obs_dim: spec.obs_dim,
             action_dim: spec.action_space.row_width(),
             feature_dim: spec.graph.feature_dim,
+            action_choices: choices(spec),
             edges: spec.graph.edges.clone(),
             max_steps: spec.max_steps,
             morphology: None,
@@ -225,6 +236,7 @@ impl AgentDecl {
         req.feature_dim = self.feature_dim as u32;
         req.num_edges = self.edges.len() as u32;
         req.max_steps = self.max_steps as u32;
+        req.action_choices = self.action_choices as u32;
         put_name(&mut req.name, &self.name);
         put_name(
             &mut req.morphology,
@@ -253,6 +265,7 @@ impl AgentDecl {
             obs_dim: req.obs_dim as usize,
             action_dim: req.action_dim as usize,
             feature_dim: req.feature_dim as usize,
+            action_choices: req.action_choices as usize,
             edges: edges
                 .chunks_exact(2)
                 .map(|e| (e[0] as usize, e[1] as usize))
@@ -307,6 +320,19 @@ impl AgentDecl {
                     run_action,
                     spec.graph.feature_dim
                 )
+            ));
+        }
+        let kind = |n: usize| match n {
+            0 => "continuous actions".to_string(),
+            n => format!("one choice among {n} per node"),
+        };
+        if self.action_choices != choices(spec) {
+            return Err(format!(
+                "simulator {:?} declares {}; run {:?} expects {}",
+                self.name,
+                kind(self.action_choices),
+                spec.name,
+                kind(choices(spec))
             ));
         }
         match (&self.morphology, run_morphology) {
@@ -398,6 +424,13 @@ mod tests {
         d.edges = vec![(0, 1), (0, 2)];
         let msg = d.check(1, &spec, None).unwrap_err();
         assert!(msg.contains("0-2") && msg.contains("1-2"), "{msg}");
+        let mut d = AgentDecl::of_spec("mine", &spec);
+        d.action_choices = 3;
+        let msg = d.check(1, &spec, None).unwrap_err();
+        assert!(
+            msg.contains("one choice among 3") && msg.contains("continuous"),
+            "{msg}"
+        );
         let d = AgentDecl::of_spec("mine", &spec);
         assert!(d.check(0, &spec, None).is_err());
         assert!(d.check(MAX_SLOTS + 1, &spec, None).is_err());

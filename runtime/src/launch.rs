@@ -45,6 +45,14 @@ pub enum LaunchError {
         #[source]
         source: std::io::Error,
     },
+    /// A child failed for a reason a restart does not fix.
+    #[error("{role} failed (its error is above); the run was stopped with its checkpoint; fix the cause, then continue with `fgrl launch --resume {}`", run_dir.display())]
+    Fatal {
+        /// The child's role.
+        role: String,
+        /// Run folder.
+        run_dir: PathBuf,
+    },
     /// A child kept dying.
     #[error("{role} died {deaths} times within {window_secs:.0} s (last: {last}); the run was stopped with its checkpoint; fix the cause, then continue with `fgrl launch --resume {}`", run_dir.display())]
     GaveUp {
@@ -320,8 +328,8 @@ impl LaunchPlan {
                     .env("FGRL_RUN_ID", &self.run_id)
                     .env("FGRL_SEAT", (self.graph.simulators + i).to_string())
                     .env("FGRL_MANAGED", "1")
-                    .env("FGRL_CONFIG", &self.config_path)
-                    .env("FGRL_RUN_DIR", &self.run_dir);
+                    .env("FGRL_CONFIG", absolute(&self.config_path))
+                    .env("FGRL_RUN_DIR", absolute(&self.run_dir));
                 if let Some(dir) = self
                     .config_path
                     .parent()
@@ -334,6 +342,11 @@ impl LaunchPlan {
             }
         }
     }
+}
+
+/// `p` from the root (the command runs in another folder).
+fn absolute(p: &Path) -> PathBuf {
+    std::path::absolute(p).unwrap_or_else(|_| p.to_path_buf())
 }
 
 fn spawn(plan: &LaunchPlan, exe: &Path, role: Role, resume: bool) -> Result<Child, LaunchError> {
@@ -364,11 +377,11 @@ pub fn launch(plan: &LaunchPlan, stop: Arc<AtomicBool>) -> Result<bool, LaunchEr
         );
     }
     // Files of half-created services of killed processes (not owned by any node).
-    remove_run_files(&plan.run_id)?;
+    remove_run_files(&plan.run_id, Duration::from_secs(2))?;
     let r = supervise(plan, stop);
     // Nothing of the run stays in shared memory.
     cleanup_dead_nodes(&plan.run_id).ok();
-    remove_run_files(&plan.run_id).ok();
+    remove_run_files(&plan.run_id, Duration::ZERO).ok();
     r
 }
 
@@ -453,6 +466,18 @@ fn supervise(plan: &LaunchPlan, stop: Arc<AtomicBool>) -> Result<bool, LaunchErr
             }
             if status.success() && role != Role::Trainer {
                 continue; // stopped when told to (the run is ending)
+            }
+            // fgrl's own processes say so by their exit code (an external
+            // command's codes are its own).
+            if status.code() == Some(crate::cli::FATAL_EXIT) && !matches!(role, Role::External(_)) {
+                log.note(&format!(
+                    "{role} failed for a reason a restart does not fix (its error is above); stopping the run"
+                ));
+                terminate(&mut children);
+                return Err(LaunchError::Fatal {
+                    role: role.to_string(),
+                    run_dir: plan.run_dir.clone(),
+                });
             }
             let now = Instant::now();
             let restarts = &mut children[k].restarts;

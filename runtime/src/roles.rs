@@ -66,9 +66,30 @@ pub enum RoleError {
     /// The simulator could not serve the run.
     #[error(transparent)]
     Client(#[from] ClientError),
+    /// The run waited for simulators in vain.
+    #[error("{0}")]
+    NoSimulator(String),
 }
 
 impl RoleError {
+    /// True when starting the process again cannot help: the config, the
+    /// environment or a peer's declaration is wrong, or the run waited for
+    /// simulators in vain (`fgrl launch` then stops the run instead of
+    /// restarting the process).
+    pub fn is_fatal(&self) -> bool {
+        matches!(
+            self,
+            RoleError::Config(_)
+                | RoleError::Graph(_)
+                | RoleError::Setup(_)
+                | RoleError::Invalid(_)
+                | RoleError::NoSimulator(_)
+                | RoleError::Train(TrainError::Setup(_))
+                | RoleError::Client(ClientError::Refused { .. })
+                | RoleError::Client(ClientError::Invalid(_))
+        )
+    }
+
     /// True when the process was stopped by SIGINT/SIGTERM.
     pub fn is_stop(&self) -> bool {
         matches!(
@@ -84,15 +105,6 @@ fn channel_params() -> &'static str {
 fn channel_returns() -> &'static str {
     "returns"
 }
-/// Observation channel of simulator `i`.
-pub fn channel_obs(i: usize) -> String {
-    format!("sim{i}/obs")
-}
-/// Action channel of simulator `i`.
-pub fn channel_act(i: usize) -> String {
-    format!("sim{i}/act")
-}
-
 fn protocol(e: String) -> IpcError {
     IpcError::Protocol(e)
 }
@@ -474,7 +486,7 @@ fn policy_loop(run_id: &str, config: &RunConfig, prof: &mut Profiler) -> Result<
     let mut last_done: Option<ParamsHeader> = None;
     let mut last_check = Instant::now();
     let mut last_served = Instant::now();
-    let sim_wait = graph.sim_wait.map(|w| w.max(STARTUP_TIMEOUT));
+    let sim_wait = graph.sim_wait;
     let hello = |work: &Option<Work>| {
         returns_tx.send(0, |_| {
             let mut r = ReturnsHeader {
@@ -539,6 +551,7 @@ fn policy_loop(run_id: &str, config: &RunConfig, prof: &mut Profiler) -> Result<
                         seat,
                         num_slots: slots as u32,
                         step_timeout_ms: graph.sim_timeout.as_millis() as u32,
+                        max_steps: spec.max_steps as u32,
                         ..JoinReply::default()
                     };
                     let link = SimLink {
@@ -786,7 +799,7 @@ fn policy_loop(run_id: &str, config: &RunConfig, prof: &mut Profiler) -> Result<
             if links.iter().any(|l| l.ready) || work.is_none() {
                 last_served = Instant::now();
             } else if let Some(w) = sim_wait.filter(|&w| last_served.elapsed() > w) {
-                return Err(RoleError::Invalid(format!(
+                return Err(RoleError::NoSimulator(format!(
                     "no simulator has served run {run_id} for {:.0} s (processes.external.wait): {} launched, {} seats for simulators started by hand",
                     w.as_secs_f64(),
                     graph.simulators,
@@ -1173,6 +1186,10 @@ pub fn run_trainer(
         exp.config().run.checkpoint_every,
     ) {
         Ok(r) => r,
+        Err(IpcError::Stopped) => {
+            exp.mark_interrupted()?;
+            return Ok(false);
+        }
         Err(e) => {
             exp.mark_interrupted()?;
             return Err(e.into());

@@ -16,9 +16,9 @@ use fgrl_sim::{Env, EpisodeStats, StepOutcome};
 
 use crate::external::AgentDecl;
 use crate::ipc::protocol::{
-    check_peer, control, flags, join_flags, join_status, now_ns, random_id, session_channel,
-    slot_kind, ActHeader, JoinReply, JoinRequest, ObsHeader, SlotReport, ANY_SEAT, JOIN_PORTS,
-    MAX_SLOTS, PROTOCOL_VERSION,
+    check_peer, control, flags, get_name, join_flags, join_status, now_ns, random_id,
+    session_channel, slot_kind, ActHeader, JoinReply, JoinRequest, ObsHeader, SlotReport, ANY_SEAT,
+    JOIN_PORTS, MAX_SLOTS, PROTOCOL_VERSION,
 };
 use crate::ipc::{IpcError, Ports, RunNode, Waiter, Wake, LIVENESS_TICK};
 use crate::profile::{Hop, Profiler};
@@ -189,7 +189,12 @@ pub fn serve(
             &session_channel(s.seat, s.session, "obs"),
             envs.len() * obs_len,
         )?;
-        obs_tx.wait_connected(&node, Duration::from_secs(10))?;
+        match obs_tx.wait_connected(&node, Duration::from_secs(10)) {
+            Ok(()) => {}
+            // The policy died between its reply and now: join the next one.
+            Err(IpcError::Timeout { .. }) => continue,
+            Err(e) => return Err(e.into()),
+        }
         // Ready: an all-idle batch tells the policy the session is open.
         obs_tx.send(envs.len() * obs_len, |_| ObsHeader {
             sim_id: s.seat,
@@ -251,6 +256,14 @@ fn join(
                 });
             }
             check_peer(REPLY_CHANNEL, r.version, r.fingerprint).map_err(IpcError::Protocol)?;
+            if r.max_steps != 0 && request.max_steps != 0 && r.max_steps != request.max_steps {
+                eprintln!(
+                    "fgrl simulator {}: run {run_id} limits episodes to {} steps, this simulator to {}; the run's limit is what its figures assume",
+                    get_name(&request.name),
+                    r.max_steps,
+                    request.max_steps
+                );
+            }
             return Ok(Session {
                 seat: r.seat,
                 session: r.session,

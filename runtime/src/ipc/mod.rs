@@ -127,10 +127,20 @@ pub fn reap_dead_nodes(config: &Config) -> Result<Vec<String>, IpcError> {
 /// of that id). Only names `fgrl_<run id>_` followed by an iceoryx2 hash or
 /// id (20+ lowercase hex digits, then `.` or `_`) are touched, so a run whose
 /// id extends this one's (`a` and `a_b`) keeps its files. Returns the count.
-pub fn remove_run_files(run_id: &str) -> Result<usize, IpcError> {
+///
+/// Files younger than `min_age` are kept: a process of the run starting at
+/// this moment may have just made them (`fgrl launch` passes 2 s before it
+/// starts the run's processes, zero after they have all stopped).
+pub fn remove_run_files(run_id: &str, min_age: Duration) -> Result<usize, IpcError> {
     if count_nodes(run_id)?.0 > 0 {
         return Ok(0);
     }
+    let cutoff = std::time::SystemTime::now() - min_age;
+    let stale = |e: &std::fs::DirEntry| {
+        e.metadata()
+            .and_then(|m| m.modified())
+            .is_ok_and(|t| t < cutoff)
+    };
     let config = run_config(run_id)?;
     let root = std::path::PathBuf::from(config.global.root_path().to_string());
     let shm = std::path::PathBuf::from("/dev/shm");
@@ -163,6 +173,7 @@ pub fn remove_run_files(run_id: &str) -> Result<usize, IpcError> {
             let name = e.file_name();
             let name = name.to_string_lossy();
             if name.strip_prefix(&prefix).is_some_and(ours)
+                && stale(&e)
                 && std::fs::remove_file(e.path()).is_ok()
             {
                 removed += 1;
@@ -212,6 +223,12 @@ pub struct Ports {
 }
 
 impl Ports {
+    /// Nodes that may open the service: every port's, plus room for nodes
+    /// that died and are not removed yet (at least iceoryx2's default 20).
+    pub fn nodes(&self) -> usize {
+        (2 * (self.senders + self.receivers)).max(20)
+    }
+
     /// One sender, one receiver: every data channel.
     pub const ONE_TO_ONE: Ports = Ports {
         senders: 1,
@@ -278,6 +295,7 @@ impl RunNode {
             .user_header::<H>()
             .max_publishers(ports.senders)
             .max_subscribers(ports.receivers)
+            .max_nodes(ports.nodes())
             .history_size(0)
             .subscriber_max_buffer_size(4)
             .subscriber_max_borrowed_samples(2)
@@ -289,6 +307,7 @@ impl RunNode {
             .event()
             .max_notifiers(ports.senders)
             .max_listeners(ports.receivers)
+            .max_nodes(ports.nodes())
             .open_or_create()
             .map_err(|e| ice(&format!("event service {channel}"), e))?;
         Ok((pubsub, event))

@@ -9,21 +9,28 @@
 //! and [`LAYOUT_FINGERPRINT`], checked by [`check_peer`].
 //!
 //! Channels of a run `ID` (service names `fgrl/ID/<channel>`, each a
-//! publish-subscribe service paired with an event service of the same name):
+//! publish-subscribe service paired with an event service of the same name;
+//! `docs/protocol.md` documents every field):
 //!
 //! | channel | from → to | user header | payload slice |
 //! | --- | --- | --- | --- |
+//! | `join` | simulators → policy | [`JoinRequest`] | `u32`: `2 × num_edges` node indices |
+//! | `join/reply` | policy → simulators | [`JoinReply`] | `u8`: a UTF-8 message |
+//! | `sim<seat>/<session>/obs` | simulator → policy | [`ObsHeader`] | `f32`: `num_slots` × `obs_len` |
+//! | `sim<seat>/<session>/act` | policy → simulator | [`ActHeader`] | `f32`: `num_slots` × `action_len` |
 //! | `params` | trainer → policy | [`ParamsHeader`] | `f32`: `num_sets` × Σ level sizes |
-//! | `returns` | policy → trainer | [`ReturnsHeader`] | [`EpisodeReturn`] per episode |
-//! | `sim<i>/obs` | simulator `i` → policy | [`ObsHeader`] | `f32`: `num_slots` × `obs_len` |
-//! | `sim<i>/act` | policy → simulator `i` | [`ActHeader`] | `f32`: `num_slots` × `action_len` |
+//! | `returns` | policy → trainer | [`ReturnsHeader`] | [`EpisodeReturn`] per episode (none for a hello) |
 //!
-//! One sample on `sim<i>/obs` carries the observations, rewards and episode
-//! flags of *every* slot of that simulator (one wake-up per policy step, not
-//! per slot). Episode seeds are not sent per job: they are a function of the
-//! [`ParamsHeader`] ([`ParamsHeader::episode_seed`]), the same function the
-//! in-process trainer uses, which is what makes `fgrl launch` reproduce
-//! `fgrl train` exactly.
+//! A simulator joins by declaring its agent ([`JoinRequest`]); an accepted
+//! one gets a seat and a session, which name its two channels (see
+//! [`session_channel`]). One sample on a session's `obs` channel carries the
+//! observations, rewards and episode flags of *every* slot of that simulator
+//! (one wake-up per policy step, not per slot). Episode seeds are not sent
+//! per job: they are a function of the [`ParamsHeader`]
+//! ([`ParamsHeader::episode_seed`]), the same function the in-process
+//! trainer uses, which is what makes `fgrl launch` reproduce `fgrl train`
+//! exactly, and what lets the episodes of a lost simulator run again
+//! elsewhere with the same result.
 
 use iceoryx2::prelude::ZeroCopySend;
 
@@ -461,8 +468,10 @@ pub struct JoinRequest {
     pub num_edges: u32,
     /// Episode step limit (0: not declared).
     pub max_steps: u32,
-    /// Zero.
-    pub reserved: u32,
+    /// 0 for continuous actions (`action_dim` values in [-1, 1] per node);
+    /// `n` ≥ 2 for one choice among `n` per node (`action_dim` is then 1:
+    /// the chosen index as an f32).
+    pub action_choices: u32,
     /// The simulator's name for messages (UTF-8, zero-padded).
     pub name: [u8; NAME_LEN],
     /// A morphology the agent follows, e.g. `walker_7_main` (UTF-8,
@@ -486,7 +495,7 @@ impl Default for JoinRequest {
             feature_dim: 0,
             num_edges: 0,
             max_steps: 0,
-            reserved: 0,
+            action_choices: 0,
             name: [0; NAME_LEN],
             morphology: [0; NAME_LEN],
         }
@@ -516,8 +525,9 @@ pub struct JoinReply {
     pub num_slots: u32,
     /// How long the policy waits for an answer to an action batch, ms.
     pub step_timeout_ms: u32,
-    /// Zero.
-    pub reserved: u32,
+    /// The run's episode step limit (`env.max_steps`, overrides included):
+    /// the simulator truncates its episodes there (0: not set).
+    pub max_steps: u32,
 }
 
 impl Default for JoinReply {
@@ -531,7 +541,7 @@ impl Default for JoinReply {
             seat: 0,
             num_slots: 0,
             step_timeout_ms: 0,
-            reserved: 0,
+            max_steps: 0,
         }
     }
 }
@@ -625,10 +635,10 @@ pub const LAYOUT_FINGERPRINT: u64 = {
         num_episodes, kind, has_batch, policy_session, trainer_session);
     let e = layout!(EpisodeReturn; tag, steps, flags, success, nmi, reserved, returns);
     let jq = layout!(JoinRequest; version, flags, fingerprint, nonce, pid, seat, num_slots,
-        num_nodes, obs_dim, action_dim, feature_dim, num_edges, max_steps, reserved, name,
+        num_nodes, obs_dim, action_dim, feature_dim, num_edges, max_steps, action_choices, name,
         morphology);
     let jr = layout!(JoinReply; version, status, fingerprint, nonce, session, seat, num_slots,
-        step_timeout_ms, reserved);
+        step_timeout_ms, max_steps);
     let head = [PROTOCOL_VERSION as usize, MAX_LEVELS, MAX_SLOTS];
     let parts: [&[usize]; 11] = [&head, &p, &t, &c, &r, &o, &a, &h, &e, &jq, &jr];
     let mut acc = 0u64;
