@@ -1,0 +1,70 @@
+#!/usr/bin/env python3
+"""A Python simulator of fgrl's walker_7_main agent without physics: every
+reset and step writes a constant observation, every step earns 1 and an
+episode lasts the run's env.max_steps (or --max-steps) steps. What remains is
+the cost of the protocol in Python: use it to measure the Python client's
+round trip and per-batch overhead (``--stats-json``), e.g.::
+
+    fgrl launch configs/external/gymnasium-walker.toml --set env.max_steps=200 \\
+      --set 'processes.external.command=["../../.venv/bin/python", "../../clients/python/examples/null_sim.py", "--slots", "8", "--print-stats"]'
+"""
+
+import argparse
+import os
+import sys
+
+import numpy as np
+
+from fgrl_client import AgentSpec, FgrlError, Simulator, Stopped, morphology
+
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+from gymnasium_walker import run_max_steps  # noqa: E402  (reads the run's env.max_steps)
+
+
+class NullWalker:
+    def __init__(self, max_steps):
+        self.max_steps = max_steps
+        self.t = 0
+        self.obs = np.zeros((7, 20), np.float32)
+        self.obs[:, 19] = morphology("walker_7_main").depths()
+        self.obs[:, 2] = 1.0
+
+    def reset_into(self, seed, out):
+        self.t = 0
+        out[...] = self.obs
+
+    def step_into(self, actions, out):
+        self.t += 1
+        out[...] = self.obs
+        return 1.0, False, self.t >= self.max_steps
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--run-id")
+    ap.add_argument("--slots", type=int, default=4)
+    ap.add_argument("--max-steps", type=int)
+    ap.add_argument("--stats-json", default=os.environ.get("FGRL_SIM_STATS_JSON"))
+    ap.add_argument("--print-stats", action="store_true")
+    a = ap.parse_args()
+    n = a.max_steps or run_max_steps() or 1000
+    sim = Simulator(AgentSpec(morphology="walker_7_main", name="null-walker", max_steps=n),
+                    slots=a.slots, run_id=a.run_id)
+    code = 0
+    try:
+        sim.serve([NullWalker(n) for _ in range(a.slots)])
+    except Stopped:
+        code = 130
+    except FgrlError as e:
+        print(f"null_sim: {e}", file=sys.stderr)
+        code = 2
+    finally:
+        if a.stats_json:
+            sim.stats.write_json(a.stats_json, seat=sim.seat_given)
+        if a.print_stats:
+            print(sim.stats.format(), file=sys.stderr)
+    return code
+
+
+if __name__ == "__main__":
+    sys.exit(main())
