@@ -15,6 +15,15 @@
 //!   best of [`REPEATS`] alternating runs each.
 //! * `runtime.profile.record_ns`: cost of one always-on counter update
 //!   including its clock read.
+//! * `runtime.python.*`: the same run with Python simulators
+//!   (`configs/external/gymnasium-walker.toml`: Gymnasium's Walker2d-v5
+//!   through `clients/python`, 2 processes × 8 slots like the Rust run),
+//!   and with the client's physics-free `null_sim.py`: round trip (the
+//!   client's own counters, the same hop as the Rust `round_trip`),
+//!   training throughput and its ratio to the Rust simulators', and where a
+//!   Python simulator's time goes (environment, client overhead per batch,
+//!   waiting). Skipped with a note when the Python environment cannot be
+//!   set up (`scripts/setup-python.sh`).
 
 use std::path::Path;
 use std::process::{Command, Stdio};
@@ -111,7 +120,164 @@ pub fn runtime_suite(opts: &ClusteringBench, log: &mut BenchLog) -> anyhow::Resu
         launch_best / train_best,
         "x (target >= 0.9)",
     );
+    match python_venv() {
+        Ok(python) => python_sims(opts, log, &sets, launch_best, &python, tmp.path())?,
+        Err(e) => log.record(
+            "runtime.python.skipped",
+            1.0,
+            &format!("Python simulators not measured: {e}"),
+        ),
+    }
     Ok(())
+}
+
+/// The project's Python environment (set up by `scripts/setup-python.sh`,
+/// run from the repository root); its python.
+fn python_venv() -> anyhow::Result<std::path::PathBuf> {
+    let script = Path::new("scripts/setup-python.sh");
+    if !script.is_file() {
+        bail!("run fgrl bench from the repository root (no scripts/setup-python.sh here)");
+    }
+    let o = Command::new("bash")
+        .arg(script)
+        .stdin(Stdio::null())
+        .stderr(Stdio::inherit())
+        .output()?;
+    if !o.status.success() {
+        bail!("scripts/setup-python.sh failed ({})", o.status);
+    }
+    let out = String::from_utf8_lossy(&o.stdout);
+    let py = out
+        .lines()
+        .last()
+        .context("setup-python.sh printed no python")?;
+    Ok(std::path::PathBuf::from(py.trim()))
+}
+
+/// Launches the Gymnasium walker with Python simulators (and the physics-free
+/// null simulator), records their round trip, throughput and time split.
+fn python_sims(
+    _opts: &ClusteringBench,
+    log: &mut BenchLog,
+    sets: &[String],
+    rust_launch: f64,
+    python: &Path,
+    tmp: &Path,
+) -> anyhow::Result<()> {
+    let config = Path::new("configs/external/gymnasium-walker.toml");
+    for (name, script) in [
+        ("gymnasium", "clients/python/examples/gymnasium_walker.py"),
+        ("null", "clients/python/examples/null_sim.py"),
+    ] {
+        let script = std::path::absolute(script)?;
+        let mut s = sets.to_vec();
+        s.push(format!(
+            "processes.external.command=[{:?}, {:?}, \"--slots\", \"8\"]",
+            python.display().to_string(),
+            script.display().to_string()
+        ));
+        s.push("processes.external.count=2".into());
+        let out = tmp.join(format!("python-{name}"));
+        let stats = tmp.join(format!("py-{name}-{{seat}}.json"));
+        let exe = std::env::current_exe()?;
+        let mut c = Command::new(exe);
+        c.arg("launch")
+            .arg(config)
+            .arg("--quiet")
+            .arg("--out")
+            .arg(&out);
+        for x in &s {
+            c.arg("--set").arg(x);
+        }
+        let o = c
+            .env("FGRL_SIM_STATS_JSON", &stats)
+            .stdin(Stdio::null())
+            .output()
+            .context("fgrl launch (Python simulators)")?;
+        if !o.status.success() {
+            bail!(
+                "fgrl launch {} with {name} Python simulators: {}\n{}",
+                config.display(),
+                o.status,
+                String::from_utf8_lossy(&o.stderr)
+            );
+        }
+        let steps = throughput(&out)?;
+        let key = |k: &str| format!("runtime.python.{name}.{k}");
+        log.record(&key("launch_env_steps_per_second"), steps, "steps/s");
+        if name == "gymnasium" {
+            log.record(
+                &key("over_rust_launch"),
+                steps / rust_launch,
+                "x (throughput with Python simulators over Rust simulators; different physics code: Gymnasium's Walker2d-v5 vs fgrl's walker_7_main)",
+            );
+        }
+        // Per-process summaries: weight by batches.
+        let mut sum = PySummary::default();
+        for seat in 0..2 {
+            let path = tmp.join(format!("py-{name}-{seat}.json"));
+            if let Ok(text) = std::fs::read_to_string(&path) {
+                sum.add(&serde_json::from_str(&text)?);
+            }
+        }
+        if sum.n == 0 {
+            bail!("the Python simulators wrote no stats ({})", stats.display());
+        }
+        let n = sum.n as f64;
+        log.record(
+            &key("round_trip_us.p50"),
+            sum.rt_p50 / n,
+            "us (mean over processes)",
+        );
+        log.record(
+            &key("round_trip_us.p99"),
+            sum.rt_p99 / n,
+            "us (mean over processes)",
+        );
+        log.record(
+            &key("env_us_per_step"),
+            sum.env_us / n,
+            "us inside reset/step per env step",
+        );
+        log.record(
+            &key("client_overhead_us_per_batch"),
+            sum.overhead_us / n,
+            "us of protocol work per batch in the Python process (receive, views, publish)",
+        );
+        log.record(
+            &key("busy_fraction"),
+            sum.busy / n,
+            "share of a Python simulator's time spent working (the rest: waiting for the policy)",
+        );
+    }
+    Ok(())
+}
+
+#[derive(Default)]
+struct PySummary {
+    n: usize,
+    rt_p50: f64,
+    rt_p99: f64,
+    env_us: f64,
+    overhead_us: f64,
+    busy: f64,
+}
+
+impl PySummary {
+    fn add(&mut self, v: &serde_json::Value) {
+        let f = |p: &[&str]| {
+            p.iter()
+                .try_fold(v, |v, k| v.get(*k))
+                .and_then(|x| x.as_f64())
+                .unwrap_or(f64::NAN)
+        };
+        self.n += 1;
+        self.rt_p50 += f(&["hops", "round_trip", "p50_us"]);
+        self.rt_p99 += f(&["hops", "round_trip", "p99_us"]);
+        self.env_us += f(&["us_per_env_step"]);
+        self.overhead_us += f(&["us_per_batch_overhead"]);
+        self.busy += f(&["busy_fraction"]);
+    }
 }
 
 fn run_fgrl(sub: &str, config: &Path, sets: &[String], out: &Path) -> anyhow::Result<()> {

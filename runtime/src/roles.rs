@@ -476,7 +476,7 @@ fn policy_loop(run_id: &str, config: &RunConfig, prof: &mut Profiler) -> Result<
 
     let node = RunNode::open(run_id, "policy")?;
     let session = random_id();
-    let mut params_rx = node.receiver::<f32, ParamsHeader>(channel_params())?;
+    let params_rx = node.receiver::<f32, ParamsHeader>(channel_params())?;
     let returns_tx = node.sender::<EpisodeReturn, ReturnsHeader>(channel_returns(), 1024)?;
     let join_rx = node.receiver_with::<u32, JoinRequest>(JOIN_CHANNEL, JOIN_CHANNEL_PORTS)?;
     let reply_tx = node.sender_with::<u8, JoinReply>(REPLY_CHANNEL, 256, REPLY_CHANNEL_PORTS)?;
@@ -506,9 +506,16 @@ fn policy_loop(run_id: &str, config: &RunConfig, prof: &mut Profiler) -> Result<
         })
     };
     hello(&work)?;
+    // Which channels to look at: bit 0 params, bit 1 join, bit 2 + k link k
+    // (everything after anything but a wait).
+    let mut woken: u128 = u128::MAX;
+    let has = |woken: u128, bit: usize| bit >= 127 || woken & (1 << bit) != 0;
     loop {
         // Simulators asking to join.
-        while let Some(sample) = join_rx.try_receive()? {
+        while has(woken, 1) {
+            let Some(sample) = join_rx.try_receive()? else {
+                break;
+            };
             let req = *sample.user_header();
             let name = get_name(&req.name);
             // A repeated request (our reply crossed it): answer the same again.
@@ -584,7 +591,10 @@ fn policy_loop(run_id: &str, config: &RunConfig, prof: &mut Profiler) -> Result<
         }
 
         // Parameter batches from the trainer.
-        while let Some(sample) = params_rx.try_receive()? {
+        while has(woken, 0) {
+            let Some(sample) = params_rx.try_receive()? else {
+                break;
+            };
             let recv_ns = now_ns();
             let h = *sample.user_header();
             check_peer(params_rx.channel(), h.version, h.fingerprint).map_err(protocol)?;
@@ -682,6 +692,9 @@ fn policy_loop(run_id: &str, config: &RunConfig, prof: &mut Profiler) -> Result<
         // Observation batches: compute one simulator's actions while the others step.
         let mut lost: Vec<(usize, String, bool)> = Vec::new();
         'links: for (li, link) in links.iter_mut().enumerate() {
+            if !has(woken, 2 + li) {
+                continue;
+            }
             while let Some(sample) = link.obs_rx.try_receive()? {
                 let recv_ns = now_ns();
                 let h = *sample.user_header();
@@ -831,14 +844,16 @@ fn policy_loop(run_id: &str, config: &RunConfig, prof: &mut Profiler) -> Result<
                 }
             })?;
             last_done = Some(w.header);
+            woken = u128::MAX;
             continue; // a sample may be waiting already
         }
 
         let mut listeners = vec![params_rx.listener(), join_rx.listener()];
         listeners.extend(links.iter().map(|l| l.obs_rx.listener()));
-        if waiter.wait(&listeners, LIVENESS_TICK)? == Wake::Tick {
-            params_rx.check_alive().ok();
-        }
+        woken = match waiter.wait_which(&listeners, LIVENESS_TICK)? {
+            0 => u128::MAX, // the tick: look at everything
+            w => w,
+        };
     }
 }
 

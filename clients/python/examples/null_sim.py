@@ -17,19 +17,22 @@ import numpy as np
 
 from fgrl_client import AgentSpec, FgrlError, Simulator, Stopped, morphology
 
-sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-from gymnasium_walker import run_max_steps  # noqa: E402  (reads the run's env.max_steps)
-
-
 class NullWalker:
-    def __init__(self, max_steps):
-        self.max_steps = max_steps
+    """The time limit is --max-steps, else the run's env.max_steps (from the
+    join reply, known once the simulator has joined)."""
+
+    def __init__(self, sim, max_steps):
+        self.sim = sim
+        self.fixed = max_steps
+        self.max_steps = max_steps or 1000
         self.t = 0
         self.obs = np.zeros((7, 20), np.float32)
         self.obs[:, 19] = morphology("walker_7_main").depths()
         self.obs[:, 2] = 1.0
 
     def reset_into(self, seed, out):
+        if self.fixed is None and self.sim.run_max_steps:
+            self.max_steps = self.sim.run_max_steps
         self.t = 0
         out[...] = self.obs
 
@@ -47,12 +50,11 @@ def main():
     ap.add_argument("--stats-json", default=os.environ.get("FGRL_SIM_STATS_JSON"))
     ap.add_argument("--print-stats", action="store_true")
     a = ap.parse_args()
-    n = a.max_steps or run_max_steps() or 1000
-    sim = Simulator(AgentSpec(morphology="walker_7_main", name="null-walker", max_steps=n),
+    sim = Simulator(AgentSpec(morphology="walker_7_main", name="null-walker", max_steps=a.max_steps or 0),
                     slots=a.slots, run_id=a.run_id)
     code = 0
     try:
-        sim.serve([NullWalker(n) for _ in range(a.slots)])
+        sim.serve([NullWalker(sim, a.max_steps) for _ in range(a.slots)])
     except Stopped:
         code = 130
     except FgrlError as e:

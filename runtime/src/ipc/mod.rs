@@ -529,18 +529,38 @@ impl Waiter {
     /// the call (attachments borrow the listeners, so they are made per wait;
     /// attaching is a few syscalls, small next to a wake-up).
     pub fn wait(&self, listeners: &[&Listener<Svc>], tick: Duration) -> Result<Wake, IpcError> {
+        Ok(match self.wait_which(listeners, tick)? {
+            0 => Wake::Tick,
+            _ => Wake::Event,
+        })
+    }
+
+    /// [`Waiter::wait`], telling which listeners have an event: bit `i` of
+    /// the result stands for `listeners[i]` (listeners from the 128th on
+    /// count as woken whenever any is); 0 when the tick passed. A receiver
+    /// whose bit is clear has nothing new (its next sample wakes the next
+    /// wait), so a process with many channels only looks at the woken ones.
+    pub fn wait_which(
+        &self,
+        listeners: &[&Listener<Svc>],
+        tick: Duration,
+    ) -> Result<u128, IpcError> {
         // A sample may already be waiting (its event consumed by try_receive).
         let guards = listeners
             .iter()
             .map(|l| self.waitset.attach_notification(*l))
             .collect::<Result<Vec<_>, _>>()
             .map_err(|e| ice("attaching to the waitset", e))?;
-        let mut woke = false;
+        let mut woke: u128 = 0;
         let r = self
             .waitset
             .wait_and_process_once_with_timeout(
-                |_| {
-                    woke = true;
+                |id| {
+                    for (i, g) in guards.iter().enumerate() {
+                        if id.has_event_from(g) {
+                            woke |= if i < 127 { 1 << i } else { u128::MAX << 127 };
+                        }
+                    }
                     CallbackProgression::Continue
                 },
                 tick,
@@ -551,8 +571,7 @@ impl Waiter {
             WaitSetRunResult::Interrupt | WaitSetRunResult::TerminationRequest => {
                 Err(IpcError::Stopped)
             }
-            _ if woke => Ok(Wake::Event),
-            _ => Ok(Wake::Tick),
+            _ => Ok(woke),
         }
     }
 }
