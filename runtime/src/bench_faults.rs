@@ -12,9 +12,12 @@
 //! * `faults.sim.recover_ms`: SIGKILL → the replacement simulator has joined;
 //! * `faults.policy.recover_ms`: SIGKILL → the restarted policy has both
 //!   simulators back;
-//! * `faults.cost_per_kill_s`: extra wall time of the run per kill (median
-//!   times are reported; the run's figures are the same with and without
-//!   the kills, which the crash tests check).
+//! * `faults.cost_per_kill_s`: extra wall time of the whole run per kill,
+//!   and `faults.extra_generation_s_per_kill`: the same from the
+//!   generations' own wall times (less exposed to the machine's noise than
+//!   the whole run's). Median times are reported; the run's figures are the
+//!   same with and without the kills (`faults.same_figures`, and the crash
+//!   tests).
 
 use std::fs::File;
 use std::path::Path;
@@ -233,12 +236,39 @@ pub fn faults_suite(opts: &ClusteringBench, log: &mut BenchLog) -> anyhow::Resul
         (faulty_wall - base_wall) / done.max(1) as f64,
         "s of extra wall time per kill",
     );
+    // Generations with a kill run longer; the excess over the median
+    // generation, less the same excess of the untouched run, per kill.
+    let excess = |d: &Path| -> anyhow::Result<f64> {
+        let mut w = gen_walls(&f(d)?);
+        let m = median(&mut w.clone());
+        w.retain(|x| x.is_finite());
+        Ok(w.iter().map(|x| (x - m).max(0.0)).sum())
+    };
+    log.record(
+        "faults.extra_generation_s_per_kill",
+        (excess(&w.dir)? - excess(&base.dir)?) / done.max(1) as f64,
+        "s (generation wall times above the median, killed run minus untouched run, per kill)",
+    );
     log.record(
         "faults.same_figures",
         if same { 1.0 } else { 0.0 },
         "1 when the killed run's metrics equal the untouched run's",
     );
     Ok(())
+}
+
+/// The `wall_seconds` of every generation in metrics.csv.
+fn gen_walls(text: &str) -> Vec<f64> {
+    let mut lines = text.lines();
+    let Some(col) = lines
+        .next()
+        .and_then(|h| h.split(',').position(|c| c == "wall_seconds"))
+    else {
+        return vec![];
+    };
+    lines
+        .filter_map(|l| l.split(',').nth(col)?.parse().ok())
+        .collect()
 }
 
 /// metrics.csv without its wall-time columns.

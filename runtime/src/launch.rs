@@ -208,11 +208,17 @@ struct Running {
     restarts: VecDeque<Instant>,
     /// It died and is started again at this time.
     restart_at: Option<Instant>,
+    /// When it was last started.
+    started: Instant,
 }
 
-/// The pause before restarting a process that died: none for the first
-/// death within the window, then 0.5 s, doubling up to 5 s (so a process
-/// that dies at once is not restarted in a tight loop).
+/// A process that lived at least this long before it died is started again
+/// at once; one that dies sooner waits [`restart_delay`].
+pub const HEALTHY_UPTIME: Duration = Duration::from_secs(2);
+
+/// The pause before restarting a process that died soon after it started:
+/// none for the first death within the window, then 0.5 s, doubling up to
+/// 5 s (so a process that dies at once is not restarted in a tight loop).
 pub fn restart_delay(deaths_in_window: usize) -> Duration {
     match deaths_in_window {
         0 | 1 => Duration::ZERO,
@@ -405,6 +411,7 @@ fn supervise(plan: &LaunchPlan, stop: Arc<AtomicBool>) -> Result<bool, LaunchErr
                 status: None,
                 restarts: VecDeque::new(),
                 restart_at: None,
+                started: Instant::now(),
             }),
             Err(e) => {
                 terminate(&mut children);
@@ -455,6 +462,7 @@ fn supervise(plan: &LaunchPlan, stop: Arc<AtomicBool>) -> Result<bool, LaunchErr
                             children[k].child = child;
                             children[k].status = None;
                             children[k].restart_at = None;
+                            children[k].started = Instant::now();
                         }
                         Err(e) => {
                             terminate(&mut children);
@@ -503,7 +511,11 @@ fn supervise(plan: &LaunchPlan, stop: Arc<AtomicBool>) -> Result<bool, LaunchErr
             }
             restarts.push_back(now);
             let n = restarts.len();
-            let delay = restart_delay(n);
+            let delay = if now - children[k].started >= HEALTHY_UPTIME {
+                Duration::ZERO
+            } else {
+                restart_delay(n)
+            };
             let when = if delay.is_zero() {
                 String::new()
             } else {
