@@ -49,11 +49,13 @@ pub const REPEATS: usize = 2;
 const STOP: u64 = u64::MAX;
 
 /// Overrides that make the launched and trained runs short.
+///
+/// The config's population and evaluation episodes are kept: how well the
+/// runtime keeps its slots busy depends on them (a population no larger
+/// than the slots leaves them idle behind the longest episode).
 fn short_run(generations: u64) -> Vec<String> {
     [
         format!("run.generations={}", generations.max(2)),
-        "optimizer.population=16".into(),
-        "run.eval_episodes=2".into(),
         "run.threads=0".into(),
         "env.max_steps=200".into(),
         "run.checkpoint_every=1000".into(),
