@@ -186,6 +186,14 @@ fn run_command(command: Command) -> Result<()> {
                 set.push(format!("run.seed={s}"));
             }
             let cfg = RunConfig::load(&config, &set)?;
+            if let fgrl_runtime::config::EnvConfig::External(e) = &cfg.env {
+                anyhow::bail!(
+                    "{}: env.kind = \"external\" ({:?}): its simulators run in other processes; train it with `fgrl launch {}`",
+                    config.display(),
+                    e.name,
+                    config.display()
+                );
+            }
             for note in cfg.notes() {
                 eprintln!("fgrl: note: {note}");
             }

@@ -122,6 +122,22 @@ fn bad_input_names_the_file_and_field() {
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(!out.status.success() && err.contains("nope.toml"), "{err}");
 
+    // An external environment cannot train in-process: refused before any run folder.
+    let dir = tempfile::tempdir().unwrap();
+    let out = fgrl()
+        .arg("train")
+        .arg(workspace().join("configs/external/rendezvous.toml"))
+        .arg("--out")
+        .arg(dir.path().join("ext"))
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        !out.status.success() && err.contains("rendezvous.toml") && err.contains("fgrl launch"),
+        "{err}"
+    );
+    assert!(!dir.path().join("ext").exists());
+
     // A malformed best.json is named by eval.
     let dir = tempfile::tempdir().unwrap();
     let run = dir.path().join("run");
