@@ -27,6 +27,7 @@ use std::time::{Duration, Instant};
 use anyhow::{bail, Context};
 
 use crate::bench::{BenchLog, ClusteringBench};
+use crate::metrics::without_timing;
 
 /// Simulator kills timed.
 pub const SIM_KILLS: usize = 6;
@@ -210,7 +211,7 @@ pub fn faults_suite(opts: &ClusteringBench, log: &mut BenchLog) -> anyhow::Resul
     }
     let done = detect.len() + policy_recover.len();
     let f = |d: &Path| std::fs::read_to_string(d.join(crate::train::files::METRICS));
-    let same = strip_wall(&f(&base.dir)?) == strip_wall(&f(&w.dir)?);
+    let same = without_timing(&f(&base.dir)?) == without_timing(&f(&w.dir)?);
     log.record(
         "faults.generations",
         generations as f64,
@@ -268,27 +269,5 @@ fn gen_walls(text: &str) -> Vec<f64> {
     };
     lines
         .filter_map(|l| l.split(',').nth(col)?.parse().ok())
-        .collect()
-}
-
-/// metrics.csv without its wall-time columns.
-fn strip_wall(text: &str) -> Vec<String> {
-    let mut lines = text.lines();
-    let Some(h) = lines.next() else {
-        return vec![];
-    };
-    let header: Vec<&str> = h.split(',').collect();
-    let keep: Vec<usize> = (0..header.len())
-        .filter(|&i| !header[i].ends_with("_seconds"))
-        .collect();
-    std::iter::once(h)
-        .chain(lines)
-        .map(|l| {
-            let v: Vec<&str> = l.split(',').collect();
-            keep.iter()
-                .filter_map(|&i| v.get(i).copied())
-                .collect::<Vec<_>>()
-                .join(",")
-        })
         .collect()
 }

@@ -165,3 +165,41 @@ impl MetricsCsv {
         self.file.flush()
     }
 }
+
+/// The lines of a `metrics.csv` text, header first, without its wall-time
+/// columns (`*_seconds`): what two runs of one config and seed agree on,
+/// however their processes were scheduled (or crashed and recovered).
+pub fn without_timing(text: &str) -> Vec<String> {
+    let mut lines = text.lines();
+    let Some(head) = lines.next() else {
+        return Vec::new();
+    };
+    let timed: Vec<bool> = head.split(',').map(|h| h.ends_with("_seconds")).collect();
+    std::iter::once(head)
+        .chain(lines)
+        .map(|l| {
+            l.split(',')
+                .enumerate()
+                .filter(|(i, _)| !timed.get(*i).copied().unwrap_or(false))
+                .map(|(_, v)| v)
+                .collect::<Vec<_>>()
+                .join(",")
+        })
+        .collect()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::without_timing;
+
+    #[test]
+    fn timing_columns_are_dropped_from_every_line() {
+        let text =
+            "generation,wall_seconds,eval_return_l0,eval_seconds\n0,1.5,-0.25,0.3\n1,2.5,0.5,0.4\n";
+        assert_eq!(
+            without_timing(text),
+            ["generation,eval_return_l0", "0,-0.25", "1,0.5"]
+        );
+        assert!(without_timing("").is_empty());
+    }
+}

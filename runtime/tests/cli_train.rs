@@ -13,19 +13,11 @@ fn workspace() -> &'static Path {
 }
 
 fn rows(metrics: &Path) -> Vec<String> {
-    std::fs::read_to_string(metrics)
-        .unwrap_or_default()
-        .lines()
+    // Without the header and the wall-time columns, which differ run to run.
+    let text = std::fs::read_to_string(metrics).unwrap_or_default();
+    fgrl_runtime::metrics::without_timing(&text)
+        .into_iter()
         .skip(1)
-        .map(|l| {
-            // Drop the wall-time columns (3..=7), which differ run to run.
-            l.split(',')
-                .enumerate()
-                .filter(|(i, _)| !(3..=7).contains(i))
-                .map(|(_, v)| v)
-                .collect::<Vec<_>>()
-                .join(",")
-        })
         .collect()
 }
 

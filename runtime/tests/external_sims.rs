@@ -248,16 +248,13 @@ fn metrics(dir: &Path, generations: usize) -> (Vec<String>, Vec<Vec<String>>) {
     (header, rows)
 }
 
-/// metrics.csv without the wall-time columns (they differ run to run).
-fn figures(dir: &Path, generations: usize) -> Vec<Vec<String>> {
-    let (header, rows) = metrics(dir, generations);
-    let keep: Vec<usize> = (0..header.len())
-        .filter(|&i| !header[i].ends_with("_seconds"))
-        .collect();
-    std::iter::once(&header)
-        .chain(&rows)
-        .map(|r| keep.iter().map(|&i| r[i].clone()).collect())
-        .collect()
+/// metrics.csv without the wall-time columns (they differ run to run),
+/// after [`metrics`] checked it.
+fn figures(dir: &Path, generations: usize) -> Vec<String> {
+    metrics(dir, generations);
+    fgrl_runtime::metrics::without_timing(
+        &std::fs::read_to_string(dir.join("metrics.csv")).unwrap(),
+    )
 }
 
 #[test]

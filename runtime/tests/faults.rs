@@ -12,6 +12,8 @@ use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
 
+use fgrl_runtime::metrics::without_timing;
+
 const FGRL: &str = env!("CARGO_BIN_EXE_fgrl");
 
 fn config() -> PathBuf {
@@ -49,23 +51,11 @@ fn fgrl(sub: &str, sets: &[String], extra: &[&str]) -> Command {
 }
 
 /// metrics.csv without the wall-time columns.
-fn figures(dir: &Path) -> Vec<Vec<String>> {
-    let text = std::fs::read_to_string(dir.join("metrics.csv")).unwrap();
-    let mut lines = text.lines();
-    let header: Vec<&str> = lines.next().unwrap().split(',').collect();
-    let keep: Vec<usize> = (0..header.len())
-        .filter(|&i| !header[i].ends_with("_seconds"))
-        .collect();
-    std::iter::once(header.join(","))
-        .chain(lines.map(String::from))
-        .map(|l| {
-            let v: Vec<&str> = l.split(',').collect();
-            keep.iter().map(|&i| v[i].to_string()).collect()
-        })
-        .collect()
+fn figures(dir: &Path) -> Vec<String> {
+    without_timing(&std::fs::read_to_string(dir.join("metrics.csv")).unwrap())
 }
 
-fn reference(tmp: &Path, seed: u64) -> Vec<Vec<String>> {
+fn reference(tmp: &Path, seed: u64) -> Vec<String> {
     let dir = tmp.join("train");
     let o = fgrl(
         "train",

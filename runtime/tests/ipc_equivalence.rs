@@ -7,6 +7,8 @@ use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Output, Stdio};
 use std::time::Duration;
 
+use fgrl_runtime::metrics::without_timing;
+
 const FGRL: &str = env!("CARGO_BIN_EXE_fgrl");
 
 fn config() -> PathBuf {
@@ -64,20 +66,8 @@ fn ok(o: Output, what: &str) {
 }
 
 /// metrics.csv without the wall-time columns.
-fn figures(dir: &Path) -> Vec<Vec<String>> {
-    let text = std::fs::read_to_string(dir.join("metrics.csv")).unwrap();
-    let mut lines = text.lines();
-    let header: Vec<&str> = lines.next().unwrap().split(',').collect();
-    let keep: Vec<usize> = (0..header.len())
-        .filter(|&i| !header[i].ends_with("_seconds"))
-        .collect();
-    let rows: Vec<Vec<String>> = std::iter::once(header.join(","))
-        .chain(lines.map(String::from))
-        .map(|l| {
-            let v: Vec<&str> = l.split(',').collect();
-            keep.iter().map(|&i| v[i].to_string()).collect()
-        })
-        .collect();
+fn figures(dir: &Path) -> Vec<String> {
+    let rows = without_timing(&std::fs::read_to_string(dir.join("metrics.csv")).unwrap());
     assert_eq!(rows.len(), 4, "header + 3 generations");
     rows
 }

@@ -45,18 +45,9 @@ fn fgrl(sub: &str, cfg: &Path, out: &Path) -> Output {
 
 /// metrics.csv without the wall-time columns.
 fn figures(dir: &Path) -> Vec<String> {
-    let text = std::fs::read_to_string(dir.join("metrics.csv")).unwrap();
-    let header: Vec<&str> = text.lines().next().unwrap().split(',').collect();
-    text.lines()
-        .map(|l| {
-            l.split(',')
-                .enumerate()
-                .filter(|(i, _)| !header[*i].ends_with("_seconds"))
-                .map(|(_, v)| v)
-                .collect::<Vec<_>>()
-                .join(",")
-        })
-        .collect()
+    fgrl_runtime::metrics::without_timing(
+        &std::fs::read_to_string(dir.join("metrics.csv")).unwrap(),
+    )
 }
 
 #[test]
