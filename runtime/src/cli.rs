@@ -44,9 +44,9 @@ pub struct LaunchArgs {
     pub quiet: bool,
 }
 
-/// `fgrl sim`.
+/// What `fgrl sim` and `fgrl policy` share: which run, which config.
 #[derive(clap::Args, Debug)]
-pub struct SimArgs {
+pub struct RoleRun {
     /// Run id (the same for every process of a run).
     #[arg(long)]
     pub run_id: String,
@@ -56,6 +56,17 @@ pub struct SimArgs {
     /// Config overrides.
     #[arg(long = "set", value_name = "KEY=VALUE")]
     pub set: Vec<String>,
+    /// Where to write the latency counters (`fgrl launch`: RUN_DIR/profile).
+    #[arg(long)]
+    pub profile_dir: Option<PathBuf>,
+}
+
+/// `fgrl sim`.
+#[derive(clap::Args, Debug)]
+pub struct SimArgs {
+    /// The run.
+    #[command(flatten)]
+    pub run: RoleRun,
     /// The seat of one of `fgrl launch`'s simulators (0-based, below
     /// processes.sim.count); without it, the simulator takes any free seat
     /// for simulators started by hand (processes.external.count).
@@ -65,26 +76,14 @@ pub struct SimArgs {
     /// may then kill it when it hangs).
     #[arg(long)]
     pub managed: bool,
-    /// Where to write the latency counters (`fgrl launch`: RUN_DIR/profile).
-    #[arg(long)]
-    pub profile_dir: Option<PathBuf>,
 }
 
 /// `fgrl policy`.
 #[derive(clap::Args, Debug)]
 pub struct PolicyArgs {
-    /// Run id.
-    #[arg(long)]
-    pub run_id: String,
-    /// Run config.
-    #[arg(long)]
-    pub config: PathBuf,
-    /// Config overrides.
-    #[arg(long = "set", value_name = "KEY=VALUE")]
-    pub set: Vec<String>,
-    /// Where to write the latency counters (`fgrl launch`: RUN_DIR/profile).
-    #[arg(long)]
-    pub profile_dir: Option<PathBuf>,
+    /// The run.
+    #[command(flatten)]
+    pub run: RoleRun,
 }
 
 /// `fgrl trainer`.
@@ -135,8 +134,8 @@ fn failed(e: crate::roles::RoleError, what: String) -> Result<i32> {
 
 /// `fgrl sim`: exit code.
 pub fn sim(a: SimArgs) -> Result<i32> {
-    let cfg = RunConfig::load(&a.config, &a.set)?;
-    match run_sim(&a.run_id, &cfg, a.index, a.managed, a.profile_dir) {
+    let cfg = RunConfig::load(&a.run.config, &a.run.set)?;
+    match run_sim(&a.run.run_id, &cfg, a.index, a.managed, a.run.profile_dir) {
         Ok(()) => Ok(0),
         Err(e) if stopped(&e) => Ok(130),
         Err(e) => failed(
@@ -151,8 +150,8 @@ pub fn sim(a: SimArgs) -> Result<i32> {
 
 /// `fgrl policy`: exit code.
 pub fn policy(a: PolicyArgs) -> Result<i32> {
-    let cfg = RunConfig::load(&a.config, &a.set)?;
-    match run_policy(&a.run_id, &cfg, a.profile_dir) {
+    let cfg = RunConfig::load(&a.run.config, &a.run.set)?;
+    match run_policy(&a.run.run_id, &cfg, a.run.profile_dir) {
         Ok(()) => Ok(0),
         Err(e) if stopped(&e) => Ok(130),
         Err(e) => failed(e, "policy".into()),
