@@ -162,9 +162,7 @@ fn clustering_generations(opts: &ClusteringBench, log: &mut BenchLog) -> anyhow:
     let mut recs = Vec::new();
     exp.run(&stop, |r| recs.push(r.clone()))?;
     let med = |f: &dyn Fn(&crate::metrics::GenerationRecord) -> f64| {
-        let mut v: Vec<f64> = recs.iter().map(f).collect();
-        v.sort_by(f64::total_cmp);
-        v[v.len() / 2]
+        crate::train::median(&mut recs.iter().map(f).collect::<Vec<f64>>())
     };
     let total = med(&|r| r.wall_seconds);
     log.record("clustering.fgnn.generation_seconds.median", total, "s");
@@ -247,8 +245,11 @@ fn cmaes_suite(opts: &ClusteringBench, log: &mut BenchLog) -> anyhow::Result<()>
                 es.tell(&f)?;
                 times.push(t_ask + t.elapsed().as_secs_f64());
             }
-            times.sort_by(f64::total_cmp);
-            log.record(&format!("{name}.median"), times[times.len() / 2], "s");
+            log.record(
+                &format!("{name}.median"),
+                crate::train::median(&mut times),
+                "s",
+            );
             log.record(&format!("{name}.worst"), *times.last().unwrap(), "s");
         }
     }

@@ -28,6 +28,7 @@ use anyhow::{bail, Context};
 
 use crate::bench::{BenchLog, ClusteringBench};
 use crate::metrics::without_timing;
+use crate::train::median;
 
 /// Simulator kills timed.
 pub const SIM_KILLS: usize = 6;
@@ -35,14 +36,6 @@ pub const SIM_KILLS: usize = 6;
 pub const POLICY_KILLS: usize = 3;
 /// Time between kills.
 pub const KILL_EVERY: Duration = Duration::from_millis(2500);
-
-fn median(v: &mut [f64]) -> f64 {
-    if v.is_empty() {
-        return f64::NAN;
-    }
-    v.sort_by(|a, b| a.total_cmp(b));
-    v[v.len() / 2]
-}
 
 struct Watched {
     child: Child,
@@ -241,9 +234,11 @@ pub fn faults_suite(opts: &ClusteringBench, log: &mut BenchLog) -> anyhow::Resul
     // generation, less the same excess of the untouched run, per kill.
     let excess = |d: &Path| -> anyhow::Result<f64> {
         let mut w = gen_walls(&f(d)?);
-        let m = median(&mut w.clone());
-        w.retain(|x| x.is_finite());
-        Ok(w.iter().map(|x| (x - m).max(0.0)).sum())
+        let m = median(&mut w);
+        Ok(w.iter()
+            .filter(|x| x.is_finite())
+            .map(|x| (x - m).max(0.0))
+            .sum())
     };
     log.record(
         "faults.extra_generation_s_per_kill",

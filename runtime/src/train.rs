@@ -586,6 +586,12 @@ fn mean(x: &[f64]) -> f64 {
     x.iter().sum::<f64>() / x.len().max(1) as f64
 }
 
+/// The median of `values` (sorted in place; NaN when empty).
+pub fn median(values: &mut [f64]) -> f64 {
+    values.sort_by(f64::total_cmp);
+    median_sorted(values)
+}
+
 fn median_sorted(x: &[f64]) -> f64 {
     match x.len() {
         0 => f64::NAN,
