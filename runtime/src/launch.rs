@@ -120,10 +120,12 @@ impl LaunchPlan {
         ))
     }
 
-    fn child(&self, exe: &Path, role: &str) -> Command {
+    /// The command line of a child; `restart`: a trainer started again
+    /// after it died continues from the run's checkpoint.
+    fn child(&self, exe: &Path, role: &str, restart: bool) -> Command {
         let mut c = Command::new(exe);
         c.arg(role).arg("--run-id").arg(&self.run_id);
-        if role == "trainer" && self.resume {
+        if role == "trainer" && (self.resume || restart) {
             c.arg("--resume").arg(&self.run_dir);
             if let Some(g) = self.generations {
                 c.arg("--generations").arg(g.to_string());
@@ -297,29 +299,12 @@ impl Log {
 pub const LAUNCH_LOG: &str = "launch.log";
 
 impl LaunchPlan {
-    fn command(&self, exe: &Path, role: Role, resume: bool) -> Command {
+    fn command(&self, exe: &Path, role: Role, restart: bool) -> Command {
         match role {
-            Role::Trainer => {
-                if resume && !self.resume {
-                    // A crashed trainer of a new run continues from its checkpoint.
-                    let mut c = Command::new(exe);
-                    c.arg("trainer")
-                        .arg("--run-id")
-                        .arg(&self.run_id)
-                        .arg("--resume")
-                        .arg(&self.run_dir);
-                    if self.quiet {
-                        c.arg("--quiet");
-                    }
-                    die_with_parent(&mut c);
-                    c
-                } else {
-                    self.child(exe, "trainer")
-                }
-            }
-            Role::Policy => self.child(exe, "policy"),
+            Role::Trainer => self.child(exe, "trainer", restart),
+            Role::Policy => self.child(exe, "policy", restart),
             Role::Sim(i) => {
-                let mut c = self.child(exe, "sim");
+                let mut c = self.child(exe, "sim", restart);
                 c.arg("--index").arg(i.to_string()).arg("--managed");
                 c
             }
@@ -355,8 +340,8 @@ fn absolute(p: &Path) -> PathBuf {
     std::path::absolute(p).unwrap_or_else(|_| p.to_path_buf())
 }
 
-fn spawn(plan: &LaunchPlan, exe: &Path, role: Role, resume: bool) -> Result<Child, LaunchError> {
-    plan.command(exe, role, resume)
+fn spawn(plan: &LaunchPlan, exe: &Path, role: Role, restart: bool) -> Result<Child, LaunchError> {
+    plan.command(exe, role, restart)
         .spawn()
         .map_err(|source| LaunchError::Spawn {
             role: role.to_string(),
