@@ -21,12 +21,13 @@
 
 use std::fs::File;
 use std::path::Path;
-use std::process::{Child, Command, Stdio};
+use std::process::{Child, Stdio};
 use std::time::{Duration, Instant};
 
 use anyhow::{bail, Context};
 
 use crate::bench::{BenchLog, ClusteringBench};
+use crate::bench_runtime::fgrl_command;
 use crate::metrics::without_timing;
 use crate::train::median;
 
@@ -98,17 +99,7 @@ impl Watched {
 }
 
 fn launch(config: &Path, sets: &[String], dir: &Path, err: &Path) -> anyhow::Result<Watched> {
-    let mut c = Command::new(std::env::current_exe()?);
-    c.arg("launch")
-        .arg(config)
-        .arg("--quiet")
-        .arg("--out")
-        .arg(dir);
-    for s in sets {
-        c.arg("--set").arg(s);
-    }
-    let child = c
-        .stdin(Stdio::null())
+    let child = fgrl_command("launch", config, sets, dir)?
         .stdout(Stdio::null())
         .stderr(File::create(err)?)
         .spawn()?;

@@ -181,19 +181,8 @@ fn python_sims(
         s.push("processes.external.count=2".into());
         let out = tmp.join(format!("python-{name}"));
         let stats = tmp.join(format!("py-{name}-{{seat}}.json"));
-        let exe = std::env::current_exe()?;
-        let mut c = Command::new(exe);
-        c.arg("launch")
-            .arg(config)
-            .arg("--quiet")
-            .arg("--out")
-            .arg(&out);
-        for x in &s {
-            c.arg("--set").arg(x);
-        }
-        let o = c
+        let o = fgrl_command("launch", config, &s, &out)?
             .env("FGRL_SIM_STATS_JSON", &stats)
-            .stdin(Stdio::null())
             .output()
             .context("fgrl launch (Python simulators)")?;
         if !o.status.success() {
@@ -282,15 +271,24 @@ impl PySummary {
     }
 }
 
-fn run_fgrl(sub: &str, config: &Path, sets: &[String], out: &Path) -> anyhow::Result<()> {
-    let exe = std::env::current_exe()?;
-    let mut c = Command::new(exe);
+/// `fgrl SUB CONFIG --quiet --out OUT --set …` of this executable, stdin closed.
+pub(crate) fn fgrl_command(
+    sub: &str,
+    config: &Path,
+    sets: &[String],
+    out: &Path,
+) -> anyhow::Result<Command> {
+    let mut c = Command::new(std::env::current_exe()?);
     c.arg(sub).arg(config).arg("--quiet").arg("--out").arg(out);
     for s in sets {
         c.arg("--set").arg(s);
     }
-    let o = c
-        .stdin(Stdio::null())
+    c.stdin(Stdio::null());
+    Ok(c)
+}
+
+fn run_fgrl(sub: &str, config: &Path, sets: &[String], out: &Path) -> anyhow::Result<()> {
+    let o = fgrl_command(sub, config, sets, out)?
         .output()
         .with_context(|| format!("fgrl {sub}"))?;
     if !o.status.success() {
