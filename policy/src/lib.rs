@@ -10,6 +10,9 @@
 //! This crate must not step environments or run optimisers: parameters come
 //! in, actions and intrinsic rewards go out.
 
+#[macro_use]
+mod simd;
+
 pub mod fastmath;
 pub mod hierarchy;
 pub mod model;

@@ -196,8 +196,11 @@ pub struct PolicyState {
     msg_sum: Vec<f32>,
     hidden: Vec<f32>,
     out: Vec<f32>,
-    input: Vec<f32>,
     degree: Vec<f32>,
+    /// The action function's inputs, hidden values and outputs, one row per worker.
+    mu_in: Vec<f32>,
+    mu_hidden: Vec<f32>,
+    mu_out: Vec<f32>,
 }
 
 impl PolicyState {
@@ -412,13 +415,6 @@ impl Policy {
         .into_iter()
         .max()
         .unwrap_or(1);
-        let max_in = [
-            self.num_nodes * self.obs_dim,
-            2 * rep + self.goal_dims.iter().copied().max().unwrap_or(0).max(rep),
-        ]
-        .into_iter()
-        .max()
-        .unwrap_or(1);
         let top = levels.len() - 1;
         PolicyState {
             t: 0,
@@ -438,8 +434,10 @@ impl Policy {
             msg_sum: vec![0.0; max_n * hid.max(rep)],
             hidden: vec![0.0; hid.max(1)],
             out: vec![0.0; max_out.max(1)],
-            input: vec![0.0; max_in.max(1)],
             degree: vec![0.0; max_n],
+            mu_in: vec![0.0; self.num_nodes * (rep + self.goal_dims.first().copied().unwrap_or(0))],
+            mu_hidden: vec![0.0; self.num_nodes * hid],
+            mu_out: vec![0.0; self.num_nodes * outputs],
         }
     }
 
@@ -590,19 +588,24 @@ impl Policy {
         let gd = if top > 0 { self.goal_dims[0] } else { 0 };
         let aw = self.action_space.row_width();
         let no = mu.outputs();
-        for i in 0..self.num_nodes {
-            let inp = &mut st.input[..gd + rep];
+        let n = self.num_nodes;
+        let width = gd + rep;
+        for (i, inp) in st.mu_in[..n * width].chunks_exact_mut(width).enumerate() {
             if gd > 0 {
                 inp[..gd].copy_from_slice(&st.goals[0][i * gd..(i + 1) * gd]);
             }
             inp[gd..].copy_from_slice(&st.hf[0][i * rep..(i + 1) * rep]);
-            mu.forward(
-                params[0],
-                &st.input[..gd + rep],
-                &mut st.hidden,
-                &mut st.out[..no],
-            );
-            let (o, a) = (&mut st.out[..no], &mut actions[i * aw..(i + 1) * aw]);
+        }
+        let hidden = &mut st.mu_hidden[..n * mu.hidden()];
+        mu.first
+            .forward_rows(params[0], &st.mu_in[..n * width], hidden, n);
+        tanh_inplace(hidden);
+        mu.second
+            .forward_rows(params[0], hidden, &mut st.mu_out[..n * no], n);
+        for (o, a) in st.mu_out[..n * no]
+            .chunks_exact_mut(no)
+            .zip(actions.chunks_exact_mut(aw))
+        {
             self.write_action(o, a);
         }
     }
@@ -610,14 +613,7 @@ impl Policy {
     /// `h0 = W1 x` for every worker.
     fn encode_workers(&self, p: &[f32], obs: &[f32], h0: &mut [f32]) {
         let enc = self.layouts[0].encoder.unwrap();
-        let rep = enc.outputs;
-        for i in 0..self.num_nodes {
-            enc.forward(
-                p,
-                &obs[i * self.obs_dim..(i + 1) * self.obs_dim],
-                &mut h0[i * rep..(i + 1) * rep],
-            );
-        }
+        enc.forward_rows(p, obs, h0, self.num_nodes);
     }
 
     /// [`Self::encode_level`] on `levels[l]` from `levels[l - 1]`.
@@ -688,36 +684,34 @@ impl Policy {
         let hid = phi.hidden();
         let adj = &self.adjacency[l];
         for _ in 0..self.rounds {
-            let h = &st.hf[l];
-            for i in 0..n {
-                let hi = &h[i * rep..(i + 1) * rep];
-                let a = &mut st.side_a[i * hid..(i + 1) * hid];
-                phi.first.forward_block(p, 0, hi, a, false);
-                phi.first.add_bias(p, a);
-                let b = &mut st.side_b[i * hid..(i + 1) * hid];
-                phi.first.forward_block(p, rep, hi, b, false);
+            let h = &st.hf[l][..n * rep];
+            let a = &mut st.side_a[..n * hid];
+            phi.first.forward_block_rows(p, 0, h, a, n, false);
+            for ai in a.chunks_exact_mut(hid) {
+                phi.first.add_bias(p, ai);
             }
+            phi.first
+                .forward_block_rows(p, rep, h, &mut st.side_b[..n * hid], n, false);
             for i in 0..n {
-                let acc = &mut st.msg_sum[i * hid..(i + 1) * hid];
-                acc.fill(0.0);
-                let nb = adj.of(i);
-                st.degree[i] = nb.len() as f32;
-                let a = &st.side_a[i * hid..(i + 1) * hid];
-                for &j in nb {
-                    fastmath::add_tanh_sum(a, &st.side_b[j * hid..(j + 1) * hid], acc);
-                }
+                st.degree[i] = adj.of(i).len() as f32;
             }
+            fastmath::neighbour_tanh_sums(
+                &st.side_a[..n * hid],
+                &st.side_b[..n * hid],
+                hid,
+                &adj.start,
+                &adj.neighbours,
+                &mut st.msg_sum[..n * hid],
+            );
             let h = &mut st.hf[l];
+            phi.second
+                .forward_block_rows(p, 0, &st.msg_sum[..n * hid], h, n, false);
             let b2 = phi.second.bias_slice(p);
-            for i in 0..n {
-                let dst = &mut h[i * rep..(i + 1) * rep];
-                if st.degree[i] == 0.0 {
+            for (dst, &d) in h.chunks_exact_mut(rep).zip(&st.degree[..n]) {
+                if d == 0.0 {
                     dst.fill(0.0);
                     continue;
                 }
-                phi.second
-                    .forward_block(p, 0, &st.msg_sum[i * hid..(i + 1) * hid], dst, false);
-                let d = st.degree[i];
                 for (x, b) in dst.iter_mut().zip(b2) {
                     *x += d * b;
                 }

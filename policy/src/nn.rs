@@ -21,10 +21,110 @@ pub fn dot(a: &[f32], b: &[f32]) -> f32 {
 }
 
 /// `y += a * x`.
-#[inline]
+#[inline(always)]
 pub fn axpy(a: f32, x: &[f32], y: &mut [f32]) {
     for (yi, xi) in y.iter_mut().zip(x) {
         *yi += a * xi;
+    }
+}
+
+/// `y += Wᵀ x` for an input-major weight `w` (`x.len()` rows of `y.len()` values).
+#[inline]
+pub fn gemv_acc(w: &[f32], x: &[f32], y: &mut [f32]) {
+    gemm_acc(w, x, y, 1);
+}
+
+crate::simd::multiversion! {
+    /// `Y += X W` for `rows` rows at once: `x` holds `rows` input rows of
+    /// `w.len() / y-width` values, `y` the `rows` output rows, both contiguous.
+    ///
+    /// The outputs are covered by blocks of 16, 8, 4 or fewer accumulators that
+    /// stay in registers for the whole pass over the inputs (a plain row-by-row
+    /// `axpy` loads and stores all of `y` once per input), and two rows share each
+    /// pass, so every weight loaded serves both. Blocks may overlap at the end of
+    /// a row: an output in two blocks is computed twice from the same initial
+    /// value, in the same order, so the result is bit-identical to the sequential
+    /// `y[k] += x[c] · w[c][k]` over `c` for every `k`, whatever the CPU.
+    pub fn gemm_acc(w: &[f32], x: &[f32], y: &mut [f32], rows: usize) => gemm_acc_portable
+}
+
+#[inline(always)]
+fn gemm_acc_portable(w: &[f32], x: &[f32], y: &mut [f32], rows: usize) {
+    if rows == 0 || y.is_empty() {
+        return;
+    }
+    let (o, inputs) = (y.len() / rows, x.len() / rows);
+    debug_assert_eq!(y.len(), rows * o);
+    debug_assert_eq!(x.len(), rows * inputs);
+    debug_assert_eq!(w.len(), inputs * o);
+    let mut r = 0;
+    while r + 2 <= rows {
+        let (x0, x1) = x[r * inputs..(r + 2) * inputs].split_at(inputs);
+        let (y0, y1) = y[r * o..(r + 2) * o].split_at_mut(o);
+        gemv_rows([x0, x1], w, [y0, y1]);
+        r += 2;
+    }
+    if r < rows {
+        gemv_rows([&x[r * inputs..]], w, [&mut y[r * o..]]);
+    }
+}
+
+/// The product for `R` rows sharing every pass over the weight.
+#[inline(always)]
+fn gemv_rows<const R: usize>(x: [&[f32]; R], w: &[f32], mut y: [&mut [f32]; R]) {
+    let o = y[0].len();
+    let mut k = 0;
+    // Disjoint passes while more than one pass's worth remains ...
+    while o - k > 32 {
+        gemv_blocks::<16, 2, R>(w, &x, &mut y, [k, k + 16]);
+        k += 32;
+    }
+    // ... then one last pass whose two blocks may overlap each other only.
+    match o - k {
+        16.. => gemv_blocks::<16, 2, R>(w, &x, &mut y, [k, o - 16]),
+        8.. => gemv_blocks::<8, 2, R>(w, &x, &mut y, [k, o - 8]),
+        4.. => gemv_blocks::<4, 2, R>(w, &x, &mut y, [k, o - 4]),
+        3 => gemv_blocks::<3, 1, R>(w, &x, &mut y, [k]),
+        2 => gemv_blocks::<2, 1, R>(w, &x, &mut y, [k]),
+        _ => gemv_blocks::<1, 1, R>(w, &x, &mut y, [k]),
+    }
+}
+
+/// One pass over the inputs for `K` blocks of `B` outputs starting at
+/// `starts`, in each of `R` rows. Every block's accumulators are loaded before
+/// any is stored, so overlapping blocks start from the same values.
+#[inline(always)]
+fn gemv_blocks<const B: usize, const K: usize, const R: usize>(
+    w: &[f32],
+    x: &[&[f32]; R],
+    y: &mut [&mut [f32]; R],
+    starts: [usize; K],
+) {
+    let o = y[0].len();
+    let mut acc = [[[0.0f32; B]; K]; R];
+    for (ar, yr) in acc.iter_mut().zip(y.iter()) {
+        for (a, &s) in ar.iter_mut().zip(&starts) {
+            a.copy_from_slice(&yr[s..s + B]);
+        }
+    }
+    for (c, wc) in w.chunks_exact(o).enumerate() {
+        let mut wb = [[0.0f32; B]; K];
+        for (b, &s) in wb.iter_mut().zip(&starts) {
+            b.copy_from_slice(&wc[s..s + B]);
+        }
+        for (ar, xr) in acc.iter_mut().zip(x.iter()) {
+            let xc = xr[c];
+            for (a, b) in ar.iter_mut().zip(&wb) {
+                for k in 0..B {
+                    a[k] += xc * b[k];
+                }
+            }
+        }
+    }
+    for (ar, yr) in acc.iter().zip(y.iter_mut()) {
+        for (a, &s) in ar.iter().zip(&starts) {
+            yr[s..s + B].copy_from_slice(a);
+        }
     }
 }
 
@@ -107,9 +207,49 @@ impl Linear {
             y.fill(0.0);
         }
         let w = &p[self.weight + col * o..self.weight + (col + x.len()) * o];
-        for (xc, wc) in x.iter().zip(w.chunks_exact(o)) {
-            axpy(*xc, wc, y);
+        gemv_acc(w, x, y);
+    }
+
+    /// `Y (+)= X W[:, cols]` for `rows` contiguous rows: row `r` of `x` is a
+    /// slice of input `r`, row `r` of `y` its `outputs` values. No bias.
+    #[inline]
+    pub fn forward_block_rows(
+        &self,
+        p: &[f32],
+        col: usize,
+        x: &[f32],
+        y: &mut [f32],
+        rows: usize,
+        accumulate: bool,
+    ) {
+        if rows == 0 {
+            return;
         }
+        let o = self.outputs;
+        let width = x.len() / rows;
+        debug_assert!(col + width <= self.inputs);
+        let y = &mut y[..rows * o];
+        if !accumulate {
+            y.fill(0.0);
+        }
+        let w = &p[self.weight + col * o..self.weight + (col + width) * o];
+        gemm_acc(w, &x[..rows * width], y, rows);
+    }
+
+    /// `Y = X Wᵀ + b` for `rows` contiguous rows of whole inputs.
+    #[inline]
+    pub fn forward_rows(&self, p: &[f32], x: &[f32], y: &mut [f32], rows: usize) {
+        let o = self.outputs;
+        let y = &mut y[..rows * o];
+        match self.bias {
+            Some(b) => {
+                for yr in y.chunks_exact_mut(o) {
+                    yr.copy_from_slice(&p[b..b + o]);
+                }
+            }
+            None => y.fill(0.0),
+        }
+        self.forward_block_rows(p, 0, &x[..rows * self.inputs], y, rows, true);
     }
 
     /// `y += b` (no-op without bias).
@@ -221,6 +361,40 @@ mod tests {
         let b: Vec<f32> = (0..37).map(|i| 1.0 - i as f32 * 0.05).collect();
         let naive: f32 = a.iter().zip(&b).map(|(x, y)| x * y).sum();
         assert!((dot(&a, &b) - naive).abs() < 1e-4);
+    }
+
+    /// The blocked product is bit-identical to row-by-row axpy for every width.
+    #[test]
+    fn gemv_matches_axpy_bit_for_bit() {
+        for o in 1..70 {
+            for inputs in [1, 3, 20, 31] {
+                let w: Vec<f32> = (0..o * inputs)
+                    .map(|i| ((i * 37) % 101) as f32 / 50.0 - 1.0)
+                    .collect();
+                let x: Vec<f32> = (0..inputs).map(|i| (i as f32 * 0.7).cos()).collect();
+                let init: Vec<f32> = (0..o).map(|i| (i as f32 * 0.3).sin()).collect();
+                let mut want = init.clone();
+                for (xc, wc) in x.iter().zip(w.chunks_exact(o)) {
+                    axpy(*xc, wc, &mut want);
+                }
+                let mut got = init.clone();
+                gemv_acc(&w, &x, &mut got);
+                assert_eq!(got, want, "outputs {o}, inputs {inputs}");
+                // Three rows at once (a pair and a single) give the same rows.
+                let xs: Vec<f32> = [x.clone(), x.iter().map(|v| -v).collect(), x.clone()].concat();
+                let mut ys = [init.clone(), init.clone(), init.clone()].concat();
+                gemm_acc(&w, &xs, &mut ys, 3);
+                let mut neg = init.clone();
+                for (xc, wc) in x.iter().zip(w.chunks_exact(o)) {
+                    axpy(-*xc, wc, &mut neg);
+                }
+                assert_eq!(
+                    ys,
+                    [want.clone(), neg, want.clone()].concat(),
+                    "outputs {o}, 3 rows"
+                );
+            }
+        }
     }
 
     #[test]
