@@ -469,8 +469,11 @@ fn policy_loop(run_id: &str, config: &RunConfig, prof: &mut Profiler) -> Result<
         spec: &spec,
         morphology: morphology.as_deref(),
     };
+    // This thread is one of the pool's workers: a batch starts computing here
+    // at once instead of waking a worker and sleeping until it is done.
     let pool = rayon::ThreadPoolBuilder::new()
         .num_threads(graph.policy_threads)
+        .use_current_thread()
         .build()
         .map_err(|e| RoleError::Invalid(format!("processes.policy.threads: {e}")))?;
 
