@@ -13,6 +13,9 @@
 //!   of the generations after the first) of `fgrl launch` over in-process
 //!   `fgrl train` on the same config, the same cores and the same seeds,
 //!   best of [`REPEATS`] alternating runs each.
+//! * `runtime.{train,launch}_cpu_us_per_env_step` and `_core_utilisation`:
+//!   CPU time of all the processes per env step, and CPU seconds over wall
+//!   seconds × cores, for the same runs: where the throughput gap goes.
 //! * `runtime.profile.record_ns`: cost of one always-on counter update
 //!   including its clock read.
 //! * `runtime.python.*`: the same run with Python simulators
@@ -83,12 +86,13 @@ pub fn runtime_suite(opts: &ClusteringBench, log: &mut BenchLog) -> anyhow::Resu
     let sets = short_run(opts.generations);
     let mut train_best: f64 = 0.0;
     let mut launch_best: f64 = 0.0;
+    let (mut train_cpu, mut launch_cpu) = (CpuUse::default(), CpuUse::default());
     for r in 0..REPEATS {
         let t = tmp.path().join(format!("train{r}"));
-        run_fgrl("train", opts.config, &sets, &t)?;
+        train_cpu.add(&measure_cpu(|| run_fgrl("train", opts.config, &sets, &t), &t)?);
         train_best = train_best.max(throughput(&t)?);
         let l = tmp.path().join(format!("launch{r}"));
-        run_fgrl("launch", opts.config, &sets, &l)?;
+        launch_cpu.add(&measure_cpu(|| run_fgrl("launch", opts.config, &sets, &l), &l)?);
         launch_best = launch_best.max(throughput(&l)?);
     }
     let profiles = profile::load_dir(&tmp.path().join("launch0"))?;
@@ -121,6 +125,26 @@ pub fn runtime_suite(opts: &ClusteringBench, log: &mut BenchLog) -> anyhow::Resu
         "runtime.launch_over_train",
         launch_best / train_best,
         "x (target >= 0.9)",
+    );
+    // Where the gap goes: CPU time per env step (all processes, start-up
+    // included) and the share of the cores kept busy.
+    let cores = std::thread::available_parallelism().map_or(1, |n| n.get()) as f64;
+    for (what, c) in [("train", &train_cpu), ("launch", &launch_cpu)] {
+        log.record(
+            &format!("runtime.{what}_cpu_us_per_env_step"),
+            c.cpu_us_per_step(),
+            "us of CPU (user + system, every process) per env step",
+        );
+        log.record(
+            &format!("runtime.{what}_core_utilisation"),
+            c.utilisation(cores),
+            "CPU seconds over wall seconds × cores",
+        );
+    }
+    log.record(
+        "runtime.launch_over_train_cpu_per_step",
+        launch_cpu.cpu_us_per_step() / train_cpu.cpu_us_per_step(),
+        "x (CPU cost of an env step under launch over in-process)",
     );
     match python_venv() {
         Ok(python) => python_sims(opts, log, &sets, launch_best, &python, tmp.path())?,
@@ -300,6 +324,68 @@ fn run_fgrl(sub: &str, config: &Path, sets: &[String], out: &Path) -> anyhow::Re
         );
     }
     Ok(())
+}
+
+/// CPU and wall time of finished child processes, and the env steps they made.
+#[derive(Default)]
+struct CpuUse {
+    cpu_s: f64,
+    wall_s: f64,
+    steps: f64,
+}
+
+impl CpuUse {
+    fn add(&mut self, o: &CpuUse) {
+        self.cpu_s += o.cpu_s;
+        self.wall_s += o.wall_s;
+        self.steps += o.steps;
+    }
+    fn cpu_us_per_step(&self) -> f64 {
+        self.cpu_s * 1e6 / self.steps.max(1.0)
+    }
+    fn utilisation(&self, cores: f64) -> f64 {
+        self.cpu_s / (self.wall_s * cores).max(1e-9)
+    }
+}
+
+/// User + system CPU seconds of every waited-for descendant so far
+/// (`fgrl launch` waits for its children, so they are counted in it).
+fn children_cpu_seconds() -> f64 {
+    let mut ru = std::mem::MaybeUninit::<libc::rusage>::zeroed();
+    // SAFETY: getrusage writes one rusage into the pointer, which points to
+    // memory of that type; RUSAGE_CHILDREN is a valid `who`.
+    let rc = unsafe { libc::getrusage(libc::RUSAGE_CHILDREN, ru.as_mut_ptr()) };
+    if rc != 0 {
+        return 0.0;
+    }
+    // SAFETY: getrusage succeeded, so it initialised the struct (and it was zeroed before).
+    let ru = unsafe { ru.assume_init() };
+    let secs = |t: libc::timeval| t.tv_sec as f64 + t.tv_usec as f64 * 1e-6;
+    secs(ru.ru_utime) + secs(ru.ru_stime)
+}
+
+/// Runs `f` (which starts and waits for an fgrl process writing `dir`) and
+/// returns the CPU, wall time and env steps of that process and its children.
+fn measure_cpu(f: impl FnOnce() -> anyhow::Result<()>, dir: &Path) -> anyhow::Result<CpuUse> {
+    let (cpu0, t0) = (children_cpu_seconds(), std::time::Instant::now());
+    f()?;
+    let (cpu, wall) = (children_cpu_seconds() - cpu0, t0.elapsed().as_secs_f64());
+    let text = std::fs::read_to_string(dir.join(crate::train::files::METRICS))?;
+    let mut lines = text.lines();
+    let header: Vec<&str> = lines.next().context("empty metrics")?.split(',').collect();
+    let col = header
+        .iter()
+        .position(|h| *h == "env_steps")
+        .context("env_steps")?;
+    let mut steps = 0.0;
+    for l in lines {
+        steps += l.split(',').nth(col).context("short row")?.parse::<f64>()?;
+    }
+    Ok(CpuUse {
+        cpu_s: cpu,
+        wall_s: wall,
+        steps,
+    })
 }
 
 /// Env steps per second of a run folder's generations after the first.
