@@ -89,10 +89,16 @@ pub fn runtime_suite(opts: &ClusteringBench, log: &mut BenchLog) -> anyhow::Resu
     let (mut train_cpu, mut launch_cpu) = (CpuUse::default(), CpuUse::default());
     for r in 0..REPEATS {
         let t = tmp.path().join(format!("train{r}"));
-        train_cpu.add(&measure_cpu(|| run_fgrl("train", opts.config, &sets, &t), &t)?);
+        train_cpu.add(&measure_cpu(
+            || run_fgrl("train", opts.config, &sets, &t),
+            &t,
+        )?);
         train_best = train_best.max(throughput(&t)?);
         let l = tmp.path().join(format!("launch{r}"));
-        launch_cpu.add(&measure_cpu(|| run_fgrl("launch", opts.config, &sets, &l), &l)?);
+        launch_cpu.add(&measure_cpu(
+            || run_fgrl("launch", opts.config, &sets, &l),
+            &l,
+        )?);
         launch_best = launch_best.max(throughput(&l)?);
     }
     let profiles = profile::load_dir(&tmp.path().join("launch0"))?;

@@ -20,7 +20,11 @@
 //!
 //! Each process writes `profile/<role>-<id>.json` into the run folder when it
 //! stops and at checkpoints: its histograms (V2 format, hex) and its event
-//! window. [`load_dir`] reads them back; [`report`] prints p50/p90/p99/max
+//! window. A process restarted by the supervisor, or started again by
+//! `fgrl resume`/`launch --resume`, adds its counts to what its predecessor
+//! left in the file, so the table covers the whole run (counts recorded
+//! after a crashed process's last write are lost with it). A simulator is
+//! filed under its seat. [`load_dir`] reads them back; [`report`] prints p50/p90/p99/max
 //! per hop and per process; [`chrome_trace`] builds the trace-event JSON
 //! ("X" complete events, `ts`/`dur` in µs, one `pid` per process, one `tid`
 //! per simulator link or thread) that Perfetto and chrome://tracing open.
@@ -127,6 +131,10 @@ pub struct Profiler {
     hists: Vec<Histogram<u64>>,
     events: Vec<Event>,
     dir: Option<PathBuf>,
+    /// What an earlier process of the same role and id (before a restart or
+    /// a resume) left in the file: added to this process's counts on write.
+    /// Read at the first write.
+    earlier: Option<(Vec<Histogram<u64>>, Vec<Event>)>,
 }
 
 fn new_hist() -> Histogram<u64> {
@@ -143,7 +151,44 @@ impl Profiler {
             hists: HOPS.iter().map(|_| new_hist()).collect(),
             events: Vec::with_capacity(WINDOW_EVENTS),
             dir,
+            earlier: None,
         }
+    }
+
+    /// Changes the index within the role (a simulator that took a free seat
+    /// learns it when it joins). Only before the first write: a file's counts
+    /// stay with the name they were first written under.
+    pub fn set_id(&mut self, id: usize) {
+        if self.earlier.is_none() {
+            self.id = id;
+        }
+    }
+
+    /// Loads, once, the counts an earlier process left under this file name;
+    /// an unreadable file is reported and replaced.
+    fn load_earlier(&mut self, path: &Path) {
+        if self.earlier.is_some() {
+            return;
+        }
+        let mut hists: Vec<Histogram<u64>> = HOPS.iter().map(|_| new_hist()).collect();
+        let mut events = Vec::new();
+        if path.exists() {
+            match load_file(path) {
+                Ok(p) => {
+                    for (hop, h) in p.hops {
+                        // Same bounds, so adding cannot fail.
+                        let _ = hists[hop as usize].add(&h);
+                    }
+                    events = p.events;
+                }
+                Err(e) => eprintln!(
+                    "fgrl {}: profile {}: {e:#}; starting it again",
+                    self.role,
+                    path.display()
+                ),
+            }
+        }
+        self.earlier = Some((hists, events));
     }
 
     /// Records a hop from `start_ns` to `end_ns` (ignored when `start_ns` is 0,
@@ -177,9 +222,12 @@ impl Profiler {
             .map(|d| d.join(format!("{}-{}.json", self.role, self.id)))
     }
 
-    /// Writes the counters (atomically); a failure is reported, not fatal.
-    pub fn write(&self) {
+    /// Writes the counters (atomically), added to those an earlier process of
+    /// the same role and id left in the file (a restarted or resumed process
+    /// continues its predecessor's counts); a failure is reported, not fatal.
+    pub fn write(&mut self) {
         let Some(path) = self.path() else { return };
+        self.load_earlier(&path);
         if let Err(e) = self.try_write(&path) {
             eprintln!("fgrl {}: profile {}: {e}", self.role, path.display());
         }
@@ -189,20 +237,28 @@ impl Profiler {
         if let Some(p) = path.parent() {
             std::fs::create_dir_all(p).map_err(|e| e.to_string())?;
         }
+        let (earlier, earlier_events) = self.earlier.as_ref().expect("loaded before writing");
         let mut hops = serde_json::Map::new();
         for &hop in &HOPS {
-            let h = &self.hists[hop as usize];
+            let mut h = earlier[hop as usize].clone();
+            h.add(&self.hists[hop as usize])
+                .map_err(|e| format!("{e:?}"))?;
             if h.is_empty() {
                 continue;
             }
             let mut bytes = Vec::new();
             V2Serializer::new()
-                .serialize(h, &mut bytes)
+                .serialize(&h, &mut bytes)
                 .map_err(|e| format!("{e:?}"))?;
             hops.insert(hop.name().into(), json!(hex(&bytes)));
         }
-        let events: Vec<Value> = self
-            .events
+        // The trace window is one process's: the earlier one's until this one has its own.
+        let window = if self.events.is_empty() {
+            earlier_events
+        } else {
+            &self.events
+        };
+        let events: Vec<Value> = window
             .iter()
             .map(|e| json!([e.hop, e.tid, e.start_ns, e.dur_ns]))
             .collect();
@@ -566,6 +622,49 @@ mod tests {
         assert!(xs
             .iter()
             .any(|e| e["name"] == "sim_to_policy" && e["dur"] == 50.0));
+    }
+
+    /// A restarted (or resumed) process adds to its predecessor's counts
+    /// instead of replacing them; a simulator renamed before its first write
+    /// writes under the new name.
+    #[test]
+    fn a_restarted_process_continues_the_counts_of_the_file() {
+        let dir = tempfile::tempdir().unwrap();
+        let first = |n: u64| {
+            let mut p = Profiler::new("policy", 0, Some(dir.path().to_path_buf()));
+            for i in 1..=n {
+                p.record(Hop::PolicyCompute, i, i + 1000, 0, 1);
+            }
+            p.write();
+            p.write(); // writing twice does not count twice
+            p
+        };
+        first(300);
+        first(200);
+        let p = load_file(&dir.path().join("policy-0.json")).unwrap();
+        let h = &p
+            .hops
+            .iter()
+            .find(|(h, _)| *h == Hop::PolicyCompute)
+            .unwrap()
+            .1;
+        assert_eq!(h.len(), 500);
+        assert_eq!(p.events.len(), 200, "the window is the latest process's");
+
+        let mut sim = Profiler::new("sim", 2, Some(dir.path().to_path_buf()));
+        sim.set_id(5);
+        sim.record(Hop::SimStep, 1, 2, 0, 0);
+        sim.write();
+        sim.set_id(6); // too late: ignored
+        sim.write();
+        assert!(dir.path().join("sim-5.json").is_file());
+        assert!(!dir.path().join("sim-2.json").exists() && !dir.path().join("sim-6.json").exists());
+        // A damaged file is replaced, not fatal.
+        std::fs::write(dir.path().join("trainer-0.json"), "{ not json").unwrap();
+        let mut t = Profiler::new("trainer", 0, Some(dir.path().to_path_buf()));
+        t.record(Hop::Batch, 1, 2, 0, 0);
+        t.write();
+        assert!(load_file(&dir.path().join("trainer-0.json")).is_ok());
     }
 
     #[test]

@@ -1136,7 +1136,7 @@ impl IpcRunner {
     }
 
     /// Tells the policy (and through it every simulator) that the run is over.
-    pub fn shutdown(&self) -> Result<(), IpcError> {
+    pub fn shutdown(&mut self) -> Result<(), IpcError> {
         self.prof.write();
         let h = self.header(Phase::Shutdown);
         self.params_tx.send(0, |_| h)?;

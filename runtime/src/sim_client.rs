@@ -184,6 +184,9 @@ pub fn serve(
             &node, &join_tx, &reply_rx, &waiter, &request, &edges, timeout, first, run_id,
         )?;
         first = false;
+        // Counters are filed under the seat (several simulators started by
+        // hand would otherwise share one file name).
+        prof.set_id(s.seat as usize);
         let act_rx = node.receiver::<f32, ActHeader>(&session_channel(s.seat, s.session, "act"))?;
         let obs_tx = node.sender::<f32, ObsHeader>(
             &session_channel(s.seat, s.session, "obs"),
