@@ -75,13 +75,10 @@ pub fn add_tanh_sum(a: &[f32], b: &[f32], acc: &mut [f32]) {
 
 crate::simd::multiversion! {
     /// In-place tanh of a slice.
-    pub fn tanh_slice(x: &mut [f32]) => tanh_slice_portable
-}
-
-#[inline(always)]
-fn tanh_slice_portable(x: &mut [f32]) {
-    for v in x {
-        *v = tanh(*v);
+    pub fn tanh_slice(x: &mut [f32]) {
+        for v in x {
+            *v = tanh(*v);
+        }
     }
 }
 
@@ -96,25 +93,15 @@ crate::simd::multiversion! {
         start: &[usize],
         neighbours: &[usize],
         acc: &mut [f32],
-    ) => neighbour_tanh_sums_portable
-}
-
-#[inline(always)]
-fn neighbour_tanh_sums_portable(
-    a: &[f32],
-    b: &[f32],
-    width: usize,
-    start: &[usize],
-    neighbours: &[usize],
-    acc: &mut [f32],
-) {
-    let n = start.len() - 1;
-    for i in 0..n {
-        let dst = &mut acc[i * width..(i + 1) * width];
-        dst.fill(0.0);
-        let ai = &a[i * width..(i + 1) * width];
-        for &j in &neighbours[start[i]..start[i + 1]] {
-            add_tanh_sum(ai, &b[j * width..(j + 1) * width], dst);
+    ) {
+        let n = start.len() - 1;
+        for i in 0..n {
+            let dst = &mut acc[i * width..(i + 1) * width];
+            dst.fill(0.0);
+            let ai = &a[i * width..(i + 1) * width];
+            for &j in &neighbours[start[i]..start[i + 1]] {
+                add_tanh_sum(ai, &b[j * width..(j + 1) * width], dst);
+            }
         }
     }
 }

@@ -45,27 +45,24 @@ crate::simd::multiversion! {
     /// a row: an output in two blocks is computed twice from the same initial
     /// value, in the same order, so the result is bit-identical to the sequential
     /// `y[k] += x[c] · w[c][k]` over `c` for every `k`, whatever the CPU.
-    pub fn gemm_acc(w: &[f32], x: &[f32], y: &mut [f32], rows: usize) => gemm_acc_portable
-}
-
-#[inline(always)]
-fn gemm_acc_portable(w: &[f32], x: &[f32], y: &mut [f32], rows: usize) {
-    if rows == 0 || y.is_empty() {
-        return;
-    }
-    let (o, inputs) = (y.len() / rows, x.len() / rows);
-    debug_assert_eq!(y.len(), rows * o);
-    debug_assert_eq!(x.len(), rows * inputs);
-    debug_assert_eq!(w.len(), inputs * o);
-    let mut r = 0;
-    while r + 2 <= rows {
-        let (x0, x1) = x[r * inputs..(r + 2) * inputs].split_at(inputs);
-        let (y0, y1) = y[r * o..(r + 2) * o].split_at_mut(o);
-        gemv_rows([x0, x1], w, [y0, y1]);
-        r += 2;
-    }
-    if r < rows {
-        gemv_rows([&x[r * inputs..]], w, [&mut y[r * o..]]);
+    pub fn gemm_acc(w: &[f32], x: &[f32], y: &mut [f32], rows: usize) {
+        if rows == 0 || y.is_empty() {
+            return;
+        }
+        let (o, inputs) = (y.len() / rows, x.len() / rows);
+        debug_assert_eq!(y.len(), rows * o);
+        debug_assert_eq!(x.len(), rows * inputs);
+        debug_assert_eq!(w.len(), inputs * o);
+        let mut r = 0;
+        while r + 2 <= rows {
+            let (x0, x1) = x[r * inputs..(r + 2) * inputs].split_at(inputs);
+            let (y0, y1) = y[r * o..(r + 2) * o].split_at_mut(o);
+            gemv_rows([x0, x1], w, [y0, y1]);
+            r += 2;
+        }
+        if r < rows {
+            gemv_rows([&x[r * inputs..]], w, [&mut y[r * o..]]);
+        }
     }
 }
 
