@@ -9,15 +9,21 @@
 //!   [`LevelReturns`] per slot of every simulator. It turns parameter batches
 //!   from the trainer into episode jobs, hands them to free slots, computes
 //!   actions for one simulator while the others step, and sends the returns
-//!   of the whole batch to the trainer in job order.
+//!   of the whole batch to the trainer in job order. Its control thread
+//!   handles joins, parameter batches, liveness and returns; each of its
+//!   `processes.policy.threads` lanes serves the simulators of its seats
+//!   (seat mod lanes) on its own iceoryx2 node and computes their actions
+//!   itself, so a simulator's batch never waits for a thread hand-over. With
+//!   a lane per core, lane `k` and its launched simulators are pinned to CPU
+//!   `k`: their wake-ups stay on one CPU. Jobs and results are shared under a
+//!   lock held only to hand jobs out and record them.
 //! * The **trainer** is the in-process [`Experiment`] (run folder, metrics,
 //!   checkpoints, resume) whose episodes run through [`IpcRunner`].
 
 use std::path::PathBuf;
-use std::sync::atomic::AtomicBool;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
-
-use rayon::prelude::*;
 
 use crate::config::{EnvConfig, RunConfig};
 use crate::external::AgentDecl;
@@ -28,7 +34,7 @@ use crate::ipc::protocol::{
     ObsHeader, ParamsHeader, Phase, ReturnsHeader, SlotCommand, SlotReport, ANY_SEAT,
     LAYOUT_FINGERPRINT, MAX_LEVELS, PROTOCOL_VERSION,
 };
-use crate::ipc::{IpcError, Receiver, RunNode, Sender, Waiter, Wake, LIVENESS_TICK};
+use crate::ipc::{IpcError, Ports, Receiver, RunNode, Sender, Waiter, Wake, LIVENESS_TICK};
 use crate::metrics::GenerationRecord;
 use crate::profile::{Hop, Profiler};
 use crate::rollout::{EnvPrototype, EpisodeResult, SetupError};
@@ -137,6 +143,9 @@ pub fn run_sim(
             proto.spec().name
         )));
     }
+    if let (true, Some(i)) = (graph.pins(), index) {
+        pin_to_cpu(sim_cpu(i, graph.policy_threads), "sim");
+    }
     let mut envs: Vec<_> = (0..graph.slots).map(|_| proto.instantiate()).collect();
     let name = index.map_or("fgrl sim".to_string(), |i| format!("fgrl sim {i}"));
     let agent = AgentDecl::of_spec(&name, proto.spec());
@@ -232,7 +241,8 @@ impl SlotRun {
 
 struct Work {
     header: ParamsHeader,
-    params: Vec<f32>,
+    /// Shared with the lanes, which compute without holding the lock.
+    params: Arc<Vec<f32>>,
     next_job: usize,
     /// Jobs of lost simulators, run again before new ones (largest first, popped from the end).
     requeued: Vec<usize>,
@@ -240,23 +250,20 @@ struct Work {
     done: usize,
 }
 
-impl Work {
-    fn params_of(&self, job: usize) -> [&[f32]; MAX_LEVELS] {
-        let set = job / self.header.episodes_per_set as usize;
-        let mut at = set * self.header.set_len();
-        let mut out: [&[f32]; MAX_LEVELS] = [&[]; MAX_LEVELS];
-        for (l, o) in out
-            .iter_mut()
-            .enumerate()
-            .take(self.header.num_levels as usize)
-        {
-            let n = self.header.level_sizes[l] as usize;
-            *o = &self.params[at..at + n];
-            at += n;
-        }
-        out
+/// The parameter vectors (one per level) of `job` in a batch's payload.
+fn params_in<'a>(header: &ParamsHeader, params: &'a [f32], job: usize) -> [&'a [f32]; MAX_LEVELS] {
+    let set = job / header.episodes_per_set as usize;
+    let mut at = set * header.set_len();
+    let mut out: [&[f32]; MAX_LEVELS] = [&[]; MAX_LEVELS];
+    for (l, o) in out.iter_mut().enumerate().take(header.num_levels as usize) {
+        let n = header.level_sizes[l] as usize;
+        *o = &params[at..at + n];
+        at += n;
     }
+    out
+}
 
+impl Work {
     /// Jobs not handed out yet.
     fn remaining(&self) -> usize {
         self.results.len() - self.next_job + self.requeued.len()
@@ -285,16 +292,16 @@ impl Work {
         }
     }
 
-    /// Hands the next job to `slot`: its reset command.
-    fn assign(&mut self, slot: &mut SlotRun) -> SlotCommand {
+    /// Hands the next job to a slot (`job` is its record): its reset command.
+    fn assign(&mut self, job: &mut Option<usize>) -> SlotCommand {
         let Some(j) = self.take_job() else {
-            slot.job = None;
+            *job = None;
             return SlotCommand::default();
         };
         let eps = self.header.episodes_per_set as usize;
         let (set, episode) = (j / eps, j % eps);
-        slot.job = Some(j);
-        slot.tag = EpisodeTag {
+        *job = Some(j);
+        let tag = EpisodeTag {
             generation: self.header.generation,
             phase: self.header.phase,
             set: set as u32,
@@ -305,40 +312,105 @@ impl Work {
             kind: slot_kind::RESET,
             reserved: 0,
             seed: self.header.episode_seed(set, episode),
-            tag: slot.tag,
+            tag,
         }
     }
 }
 
-/// One simulator session, as the policy sees it.
-struct SimLink {
+/// One simulator session as the whole policy sees it (shared by the control
+/// thread and the lane that serves it).
+struct LinkMeta {
     seat: u32,
     nonce: u64,
     pid: u32,
     managed: bool,
     name: String,
-    obs_rx: Receiver<f32, ObsHeader>,
-    act_tx: Sender<f32, ActHeader>,
+    session: u64,
+    num_slots: usize,
     reply: JoinReply,
-    slots: Vec<SlotRun>,
+    /// The lane (policy thread) that serves it.
+    lane: usize,
+    /// The job of each slot (a mirror of the lane's slots, for requeueing).
+    jobs: Vec<Option<usize>>,
     /// The simulator's all-idle first batch arrived.
     ready: bool,
     /// An action batch is out (or, before `ready`, the first batch is awaited).
     busy: bool,
     sent_at: Instant,
-    step: u64,
+    /// The lane has opened the session's ports.
+    opened: bool,
+    /// Set by the lane when it finds the link broken; the control thread drops it.
+    lost: Option<String>,
 }
 
-impl SimLink {
-    fn act_header(&self, act_len: usize) -> ActHeader {
-        ActHeader {
-            sim_id: self.seat,
-            step: self.step + 1,
-            num_slots: self.slots.len() as u32,
-            action_len: act_len as u32,
-            ..ActHeader::default()
+/// What the control thread and the lanes share.
+struct Shared {
+    work: Option<Work>,
+    links: Vec<LinkMeta>,
+    /// Bumped when a batch is replaced: lanes forget their slots' jobs.
+    epoch: u64,
+    shutdown: bool,
+    /// A lane's fatal error.
+    fatal: Option<RoleError>,
+}
+
+impl Shared {
+    /// Hands jobs to a lane's links whose slots are all free, spread evenly
+    /// over every free link of the run (a batch smaller than the slots, e.g.
+    /// an evaluation, still runs on every simulator). Returns, per link
+    /// served, the index into `links` and its command header.
+    fn commands_for_idle(&mut self, lane: usize, act_len: usize) -> Vec<(u64, ActHeader)> {
+        let Some(w) = self.work.as_mut() else {
+            return Vec::new();
+        };
+        let free = self
+            .links
+            .iter()
+            .filter(|l| l.ready && !l.busy)
+            .count()
+            .max(1);
+        let quota = w.remaining().div_ceil(free);
+        let mut out = Vec::new();
+        for link in self
+            .links
+            .iter_mut()
+            .filter(|l| l.lane == lane && l.ready && !l.busy)
+        {
+            if !w.queued() {
+                break;
+            }
+            let mut h = ActHeader {
+                sim_id: link.seat,
+                num_slots: link.num_slots as u32,
+                action_len: act_len as u32,
+                ..ActHeader::default()
+            };
+            for k in 0..link.num_slots {
+                h.slots[k] = if k < quota {
+                    w.assign(&mut link.jobs[k])
+                } else {
+                    link.jobs[k] = None;
+                    SlotCommand::default()
+                };
+            }
+            link.busy = true;
+            link.sent_at = Instant::now();
+            out.push((link.nonce, h));
         }
+        out
     }
+}
+
+/// The lane's side of a link: its ports and its slots.
+struct LaneLink {
+    nonce: u64,
+    seat: u32,
+    obs_rx: Receiver<f32, ObsHeader>,
+    act_tx: Sender<f32, ActHeader>,
+    slots: Vec<SlotRun>,
+    step: u64,
+    /// Its all-idle first batch arrived.
+    ready: bool,
 }
 
 /// What the policy knows about the agent simulators must declare.
@@ -356,7 +428,7 @@ impl Admission<'_> {
         &self,
         req: &JoinRequest,
         edges: &[u32],
-        links: &[SimLink],
+        links: &[LinkMeta],
     ) -> Result<(u32, Option<usize>), String> {
         let name = get_name(&req.name);
         if req.version != PROTOCOL_VERSION || req.fingerprint != LAYOUT_FINGERPRINT {
@@ -412,26 +484,20 @@ pub fn run_policy(
     config: &RunConfig,
     profile_dir: Option<PathBuf>,
 ) -> Result<(), RoleError> {
-    let mut prof = Profiler::new("policy", 0, profile_dir);
-    let r = policy_loop(run_id, config, &mut prof);
-    prof.write();
+    let prof = Mutex::new(Profiler::new("policy", 0, profile_dir));
+    let r = policy_process(run_id, config, &prof);
+    prof.lock().unwrap_or_else(|e| e.into_inner()).write();
     r
 }
 
 /// Removes link `k`: its unfinished jobs run again elsewhere; a hung
 /// simulator the launcher manages is killed so that the launcher replaces it.
-fn drop_link(
-    links: &mut Vec<SimLink>,
-    k: usize,
-    work: &mut Option<Work>,
-    reason: &str,
-    kill: bool,
-) {
-    let link = links.remove(k);
+fn drop_link(shared: &mut Shared, k: usize, reason: &str, kill: bool) -> LinkMeta {
+    let link = shared.links.remove(k);
     let mut again = 0;
-    if let Some(w) = work.as_mut() {
-        for j in link.slots.iter().filter_map(|s| s.job) {
-            w.requeue(j);
+    if let Some(w) = shared.work.as_mut() {
+        for j in link.jobs.iter().flatten() {
+            w.requeue(*j);
             again += 1;
         }
     }
@@ -444,10 +510,84 @@ fn drop_link(
         // process of this run that stopped answering (the launcher restarts it).
         unsafe { libc::kill(link.pid as libc::pid_t, libc::SIGKILL) };
     }
+    link
 }
 
-fn policy_loop(run_id: &str, config: &RunConfig, prof: &mut Profiler) -> Result<(), RoleError> {
-    let every = config.run.checkpoint_every.max(1);
+/// Everything a lane and the control thread read but do not change.
+struct PolicyCtx<'a> {
+    run_id: &'a str,
+    config: &'a RunConfig,
+    graph: &'a ProcessGraph,
+    policy: &'a Policy,
+    obs_len: usize,
+    act_len: usize,
+    levels: usize,
+    lanes: usize,
+    /// The process's session: names its internal wake-up channels.
+    session: u64,
+    shared: &'a Mutex<Shared>,
+    prof: &'a Mutex<Profiler>,
+}
+
+impl PolicyCtx<'_> {
+    fn lock(&self) -> std::sync::MutexGuard<'_, Shared> {
+        self.shared.lock().unwrap_or_else(|e| e.into_inner())
+    }
+    fn record(&self, hop: Hop, start: u64, end: u64, tid: u32, generation: u64) {
+        self.prof
+            .lock()
+            .unwrap_or_else(|e| e.into_inner())
+            .record(hop, start, end, tid, generation);
+    }
+    /// The lane that serves `seat`: launched simulators are spread over the
+    /// lanes as the launcher spreads them over the CPUs (see [`sim_cpu`]).
+    fn lane_of(&self, seat: u32) -> usize {
+        seat as usize % self.lanes
+    }
+    /// The channel that wakes lane `k` (internal to this process).
+    fn lane_channel(&self, k: usize) -> String {
+        format!("policy/{:016x}/lane{k}", self.session)
+    }
+    /// The channel lanes wake the control thread on.
+    fn control_channel(&self) -> String {
+        format!("policy/{:016x}/control", self.session)
+    }
+}
+
+/// The CPU a policy lane, and the launched simulators it serves, run on when
+/// `processes.policy.pin` is in effect ([`ProcessGraph::pins`]): lane `k` on
+/// CPU `k mod cores`, and the simulator of seat `s` on its lane's CPU. A simulator and the thread that computes its
+/// actions then wake each other on one CPU (cheap), not across CPUs.
+pub fn sim_cpu(seat: usize, lanes: usize) -> usize {
+    lane_cpu(seat % lanes.max(1))
+}
+
+fn lane_cpu(lane: usize) -> usize {
+    lane % std::thread::available_parallelism().map_or(1, |n| n.get())
+}
+
+/// Pins the calling thread to `cpu` (best effort: a failure is reported).
+pub fn pin_to_cpu(cpu: usize, who: &str) {
+    // SAFETY: cpu_set_t is plain data, zeroed is the empty set; CPU_SET and
+    // sched_setaffinity get a pointer to it and its size, pid 0 is this thread.
+    let rc = unsafe {
+        let mut set: libc::cpu_set_t = std::mem::zeroed();
+        libc::CPU_SET(cpu, &mut set);
+        libc::sched_setaffinity(0, std::mem::size_of::<libc::cpu_set_t>(), &set)
+    };
+    if rc != 0 {
+        eprintln!(
+            "fgrl {who}: could not pin to CPU {cpu}: {}",
+            std::io::Error::last_os_error()
+        );
+    }
+}
+
+fn policy_process(
+    run_id: &str,
+    config: &RunConfig,
+    prof: &Mutex<Profiler>,
+) -> Result<(), RoleError> {
     let graph = ProcessGraph::from_config(config)?;
     let (proto, policy) = build_parts(config)?;
     let levels = policy.num_levels();
@@ -456,41 +596,116 @@ fn policy_loop(run_id: &str, config: &RunConfig, prof: &mut Profiler) -> Result<
             "the hierarchy has {levels} levels; the protocol carries at most {MAX_LEVELS}"
         )));
     }
-    let sizes = policy.param_counts();
     let spec = proto.spec().clone();
-    let (obs_len, act_len) = (spec.obs_len(), spec.action_len());
-    let morphology = match &config.env {
+    let shared = Mutex::new(Shared {
+        work: None,
+        links: Vec::new(),
+        epoch: 0,
+        shutdown: false,
+        fatal: None,
+    });
+    let ctx = PolicyCtx {
+        run_id,
+        config,
+        graph: &graph,
+        policy: &policy,
+        obs_len: spec.obs_len(),
+        act_len: spec.action_len(),
+        levels,
+        lanes: graph.policy_threads.max(1),
+        session: random_id(),
+        shared: &shared,
+        prof,
+    };
+    let stop = AtomicBool::new(false);
+    std::thread::scope(|s| {
+        // The control thread's node exists before the lanes start (they wake it).
+        let node = RunNode::open(run_id, "policy")?;
+        let control_rx = node.receiver_with::<u8, u64>(
+            &ctx.control_channel(),
+            Ports {
+                senders: ctx.lanes,
+                receivers: 1,
+            },
+        )?;
+        let lanes: Vec<_> = (0..ctx.lanes)
+            .map(|k| {
+                let (ctx, stop) = (&ctx, &stop);
+                s.spawn(move || {
+                    let r = lane_loop(ctx, k, stop);
+                    if let Err(e) = r {
+                        let mut sh = ctx.lock();
+                        if sh.fatal.is_none() && !matches!(e, RoleError::Ipc(IpcError::Stopped)) {
+                            sh.fatal = Some(e);
+                        }
+                    }
+                    stop.store(true, Ordering::SeqCst);
+                })
+            })
+            .collect();
+        let r = control_loop(&ctx, &node, &control_rx, &spec, &stop);
+        stop.store(true, Ordering::SeqCst);
+        // Wake the lanes so that they see the stop at once.
+        for k in 0..ctx.lanes {
+            if let Ok(tx) = node.sender::<u8, u64>(&ctx.lane_channel(k), 1) {
+                let _ = tx.send(0, |_| 0);
+            }
+        }
+        for l in lanes {
+            let _ = l.join();
+        }
+        let fatal = ctx.lock().fatal.take();
+        match (r, fatal) {
+            (Err(RoleError::Ipc(IpcError::Stopped)), Some(e)) => Err(e),
+            (Err(e), _) => Err(e),
+            (Ok(()), Some(e)) => Err(e),
+            (Ok(()), None) => Ok(()),
+        }
+    })
+}
+
+/// The control thread: joins, parameter batches, liveness, returns.
+fn control_loop(
+    ctx: &PolicyCtx<'_>,
+    node: &RunNode,
+    control_rx: &Receiver<u8, u64>,
+    spec: &fgrl_sim::EnvSpec,
+    stop: &AtomicBool,
+) -> Result<(), RoleError> {
+    let (graph, run_id) = (ctx.graph, ctx.run_id);
+    let every = ctx.config.run.checkpoint_every.max(1);
+    let sizes = ctx.policy.param_counts();
+    let morphology = match &ctx.config.env {
         EnvConfig::External(c) => c.morphology.clone(),
         _ => None,
     };
     let admission = Admission {
         run_id,
-        graph: &graph,
-        spec: &spec,
+        graph,
+        spec,
         morphology: morphology.as_deref(),
     };
-    // This thread is one of the pool's workers: a batch starts computing here
-    // at once instead of waking a worker and sleeping until it is done.
-    let pool = rayon::ThreadPoolBuilder::new()
-        .num_threads(graph.policy_threads)
-        .use_current_thread()
-        .build()
-        .map_err(|e| RoleError::Invalid(format!("processes.policy.threads: {e}")))?;
-
-    let node = RunNode::open(run_id, "policy")?;
-    let session = random_id();
     let params_rx = node.receiver::<f32, ParamsHeader>(channel_params())?;
     let returns_tx = node.sender::<EpisodeReturn, ReturnsHeader>(channel_returns(), 1024)?;
     let join_rx = node.receiver_with::<u32, JoinRequest>(JOIN_CHANNEL, JOIN_CHANNEL_PORTS)?;
     let reply_tx = node.sender_with::<u8, JoinReply>(REPLY_CHANNEL, 256, REPLY_CHANNEL_PORTS)?;
+    let lane_tx = (0..ctx.lanes)
+        .map(|k| node.sender::<u8, u64>(&ctx.lane_channel(k), 1))
+        .collect::<Result<Vec<_>, _>>()?;
+    let wake_lane = |k: usize| lane_tx[k].send(0, |_| 0);
+    let wake_all = || -> Result<(), IpcError> {
+        for k in 0..ctx.lanes {
+            wake_lane(k)?;
+        }
+        Ok(())
+    };
     let waiter = Waiter::new()?;
-    let mut links: Vec<SimLink> = Vec::new();
-    let mut work: Option<Work> = None;
     let mut last_done: Option<ParamsHeader> = None;
     let mut last_check = Instant::now();
     let mut last_served = Instant::now();
-    let sim_wait = graph.sim_wait;
-    let hello = |work: &Option<Work>| {
+    let levels = ctx.levels;
+    let session = ctx.session;
+    let hello = |work: Option<&Work>| {
         returns_tx.send(0, |_| {
             let mut r = ReturnsHeader {
                 kind: returns_kind::HELLO,
@@ -508,12 +723,14 @@ fn policy_loop(run_id: &str, config: &RunConfig, prof: &mut Profiler) -> Result<
             r
         })
     };
-    hello(&work)?;
-    // Which channels to look at: bit 0 params, bit 1 join, bit 2 + k link k
-    // (everything after anything but a wait).
+    hello(None)?;
+    // Which channels to look at: bit 0 params, bit 1 join, bit 2 the lanes.
     let mut woken: u128 = u128::MAX;
-    let has = |woken: u128, bit: usize| bit >= 127 || woken & (1 << bit) != 0;
+    let has = |woken: u128, bit: u32| woken & (1 << bit) != 0;
     loop {
+        if stop.load(Ordering::SeqCst) {
+            return Ok(());
+        }
         // Simulators asking to join.
         while has(woken, 1) {
             let Some(sample) = join_rx.try_receive()? else {
@@ -521,14 +738,16 @@ fn policy_loop(run_id: &str, config: &RunConfig, prof: &mut Profiler) -> Result<
             };
             let req = *sample.user_header();
             let name = get_name(&req.name);
+            let mut sh = ctx.lock();
             // A repeated request (our reply crossed it): answer the same again.
-            if let Some(l) = links.iter().find(|l| l.nonce == req.nonce) {
+            if let Some(l) = sh.links.iter().find(|l| l.nonce == req.nonce) {
                 let r = l.reply;
                 reply_tx.send(0, |_| r)?;
                 continue;
             }
-            match admission.admit(&req, sample.payload(), &links) {
+            match admission.admit(&req, sample.payload(), &sh.links) {
                 Err(message) => {
+                    drop(sh);
                     eprintln!(
                         "fgrl policy: refused simulator {name:?} (pid {}): {message}",
                         req.pid
@@ -543,47 +762,60 @@ fn policy_loop(run_id: &str, config: &RunConfig, prof: &mut Profiler) -> Result<
                     })?;
                 }
                 Ok((seat, replaced)) => {
+                    let mut woke = Vec::new();
                     if let Some(k) = replaced {
-                        drop_link(
-                            &mut links,
-                            k,
-                            &mut work,
-                            "a new process took its seat",
-                            false,
-                        );
+                        let old = drop_link(&mut sh, k, "a new process took its seat", false);
+                        woke.push(old.lane);
                     }
-                    let sess = random_id();
                     let slots = req.num_slots as usize;
                     let reply = JoinReply {
                         status: join_status::ACCEPTED,
                         nonce: req.nonce,
-                        session: sess,
+                        session: random_id(),
                         seat,
                         num_slots: slots as u32,
                         step_timeout_ms: graph.sim_timeout.as_millis() as u32,
                         max_steps: spec.max_steps as u32,
                         ..JoinReply::default()
                     };
-                    let link = SimLink {
+                    let lane = ctx.lane_of(seat);
+                    sh.links.push(LinkMeta {
                         seat,
                         nonce: req.nonce,
                         pid: req.pid,
                         managed: req.flags & join_flags::MANAGED != 0,
                         name: name.clone(),
-                        obs_rx: node
-                            .receiver::<f32, ObsHeader>(&session_channel(seat, sess, "obs"))?,
-                        act_tx: node.sender::<f32, ActHeader>(
-                            &session_channel(seat, sess, "act"),
-                            slots * act_len,
-                        )?,
+                        session: reply.session,
+                        num_slots: slots,
                         reply,
-                        slots: (0..slots).map(|_| SlotRun::new(&policy)).collect(),
+                        lane,
+                        jobs: vec![None; slots],
                         ready: false,
                         busy: true,
                         sent_at: Instant::now(),
-                        step: 0,
-                    };
-                    links.push(link);
+                        opened: false,
+                        lost: None,
+                    });
+                    drop(sh);
+                    woke.push(lane);
+                    // The lane opens the session's ports before the reply goes
+                    // out, so the simulator never races it creating them.
+                    for k in woke {
+                        wake_lane(k)?;
+                    }
+                    let asked = Instant::now();
+                    while asked.elapsed() < Duration::from_secs(5) && !stop.load(Ordering::SeqCst) {
+                        let open = ctx
+                            .lock()
+                            .links
+                            .iter()
+                            .find(|l| l.nonce == req.nonce)
+                            .is_none_or(|l| l.opened || l.lost.is_some());
+                        if open {
+                            break;
+                        }
+                        std::thread::sleep(Duration::from_micros(100));
+                    }
                     reply_tx.send(0, |_| reply)?;
                     eprintln!(
                         "fgrl policy: simulator {name:?} (pid {}, {slots} slots) joined as seat {seat}",
@@ -601,28 +833,25 @@ fn policy_loop(run_id: &str, config: &RunConfig, prof: &mut Profiler) -> Result<
             let recv_ns = now_ns();
             let h = *sample.user_header();
             check_peer(params_rx.channel(), h.version, h.fingerprint).map_err(protocol)?;
-            prof.record(Hop::ParamsToPolicy, h.sent_ns, recv_ns, 0, h.generation);
+            ctx.record(Hop::ParamsToPolicy, h.sent_ns, recv_ns, 0, h.generation);
             match Phase::from_wire(h.phase) {
                 Some(Phase::Shutdown) => {
-                    for l in &links {
-                        l.act_tx.send(0, |_| ActHeader {
-                            control: control::SHUTDOWN,
-                            ..l.act_header(act_len)
-                        })?;
-                    }
+                    ctx.lock().shutdown = true;
+                    wake_all()?;
                     return Ok(());
                 }
                 None => return Err(protocol(format!("params: unknown phase {}", h.phase)).into()),
                 _ => {}
             }
+            let mut sh = ctx.lock();
             // The trainer repeats a batch until it hears that it arrived.
-            if work.as_ref().is_some_and(|w| w.header.same_batch(&h))
+            if sh.work.as_ref().is_some_and(|w| w.header.same_batch(&h))
                 || last_done.is_some_and(|d| d.same_batch(&h))
             {
                 continue;
             }
             if h.phase == Phase::Train as u32 && h.generation.is_multiple_of(every) {
-                prof.write();
+                ctx.prof.lock().unwrap_or_else(|e| e.into_inner()).write();
             }
             let theirs: Vec<usize> = h.level_sizes[..(h.num_levels as usize).min(MAX_LEVELS)]
                 .iter()
@@ -643,162 +872,55 @@ fn policy_loop(run_id: &str, config: &RunConfig, prof: &mut Profiler) -> Result<
                 ))
                 .into());
             }
-            if let Some(old) = work.take() {
+            if let Some(old) = sh.work.take() {
                 // A restarted trainer sends its own batch: the old one is dropped
                 // (reports of its episodes still on the way are ignored).
                 eprintln!(
                     "fgrl policy: generation {} from a new trainer session replaces generation {}",
                     h.generation, old.header.generation
                 );
-                for slot in links.iter_mut().flat_map(|l| l.slots.iter_mut()) {
-                    slot.job = None;
+                sh.epoch += 1;
+                for l in &mut sh.links {
+                    l.jobs.fill(None);
                 }
             }
-            work = Some(Work {
+            sh.work = Some(Work {
                 header: h,
-                params: sample.payload().to_vec(),
+                params: Arc::new(sample.payload().to_vec()),
                 next_job: 0,
                 requeued: Vec::new(),
                 results: vec![None; h.num_jobs()],
                 done: 0,
             });
-            hello(&work)?;
+            hello(sh.work.as_ref())?;
+            drop(sh);
+            wake_all()?;
+        }
+        if has(woken, 2) {
+            while control_rx.try_receive()?.is_some() {}
         }
 
-        // Jobs to simulators whose slots are all free, spread evenly over
-        // them (a batch smaller than the slots, e.g. an evaluation, still
-        // runs on every simulator; the schedule never changes the results).
-        if let Some(w) = work.as_mut() {
-            let free = links.iter().filter(|l| l.ready && !l.busy).count().max(1);
-            let quota = w.remaining().div_ceil(free);
-            for link in links.iter_mut().filter(|l| l.ready && !l.busy) {
-                if !w.queued() {
-                    break;
-                }
-                let mut h = link.act_header(act_len);
-                for (k, slot) in link.slots.iter_mut().enumerate() {
-                    h.slots[k] = if k < quota {
-                        w.assign(slot)
-                    } else {
-                        slot.job = None;
-                        SlotCommand::default()
-                    };
-                }
-                h.policy_done_ns = now_ns();
-                link.act_tx.send(link.slots.len() * act_len, |_| h)?;
-                link.step += 1;
-                link.busy = true;
-                link.sent_at = Instant::now();
-            }
-        }
-
-        // Observation batches: compute one simulator's actions while the others step.
-        let mut lost: Vec<(usize, String, bool)> = Vec::new();
-        'links: for (li, link) in links.iter_mut().enumerate() {
-            if !has(woken, 2 + li) {
-                continue;
-            }
-            while let Some(sample) = link.obs_rx.try_receive()? {
-                let recv_ns = now_ns();
-                let h = *sample.user_header();
-                let n = link.slots.len();
-                if let Err(e) = check_peer(link.obs_rx.channel(), h.version, h.fingerprint) {
-                    lost.push((li, e, false));
-                    continue 'links;
-                }
-                if h.num_slots as usize != n || h.obs_len as usize != obs_len {
-                    let e = format!(
-                        "it sent {} slots × {} observations, expected {n} × {obs_len}",
-                        h.num_slots, h.obs_len
-                    );
-                    lost.push((li, e, false));
-                    continue 'links;
-                }
-                link.busy = false;
-                if !link.ready {
-                    link.ready = true;
-                    continue;
-                }
-                let Some(w) = work.as_mut() else {
-                    continue;
-                };
-                let generation = w.header.generation;
-                let seat = link.seat;
-                prof.record(Hop::SimToPolicy, h.sim_sent_ns, recv_ns, seat, generation);
-                let mut reports = h.slots;
-                for (k, slot) in link.slots.iter().enumerate() {
-                    let rep = &mut reports[k];
-                    if rep.kind == slot_kind::IDLE {
-                        continue;
-                    }
-                    if slot.job.is_none() {
-                        // An episode of a dropped batch: forget it.
-                        rep.kind = slot_kind::IDLE;
-                    } else if rep.tag != slot.tag {
-                        let e = format!("slot {k} reports {:?}, expected {:?}", rep.tag, slot.tag);
-                        lost.push((li, e, false));
-                        continue 'links;
-                    }
-                }
-                let continuing = reports[..n].iter().any(|r| {
-                    r.kind == slot_kind::RESET
-                        || (r.kind == slot_kind::STEP
-                            && r.flags & (flags::TERMINATED | flags::TRUNCATED) == 0)
-                });
-                let mut cmds = link.act_header(act_len);
-                cmds.obs_sent_ns = h.sim_sent_ns;
-                cmds.policy_recv_ns = recv_ns;
-                let ctx = StepCtx {
-                    policy: &policy,
-                    reward: &config.reward,
-                    pool: &pool,
-                    obs_len,
-                    act_len,
-                    levels,
-                };
-                if continuing || w.queued() {
-                    let slots = &mut link.slots;
-                    link.act_tx.send(n * act_len, |acts| {
-                        ctx.step(slots, w, &reports, sample.payload(), acts, &mut cmds);
-                        cmds.policy_done_ns = now_ns();
-                        prof.record(
-                            Hop::PolicyCompute,
-                            recv_ns,
-                            cmds.policy_done_ns,
-                            seat,
-                            generation,
-                        );
-                        cmds
-                    })?;
-                    link.step += 1;
-                    link.busy = true;
-                    link.sent_at = Instant::now();
-                } else {
-                    // Every slot finishes now and no job is left: record, stay idle.
-                    let mut scratch = vec![0.0; n * act_len];
-                    ctx.step(
-                        &mut link.slots,
-                        w,
-                        &reports,
-                        sample.payload(),
-                        &mut scratch,
-                        &mut cmds,
-                    );
-                    prof.record(Hop::PolicyCompute, recv_ns, now_ns(), seat, generation);
-                }
-            }
-        }
-
-        // Liveness, at most every tick: dead processes, silent or hung simulators.
-        if last_check.elapsed() >= LIVENESS_TICK || !lost.is_empty() {
-            last_check = Instant::now();
-            let dead = node.reap_dead()?;
-            for (li, link) in links.iter().enumerate() {
+        // Liveness, at most every tick: dead processes, silent or hung
+        // simulators, links a lane found broken.
+        let mut sh = ctx.lock();
+        let flagged = sh.links.iter().any(|l| l.lost.is_some());
+        if last_check.elapsed() >= LIVENESS_TICK || flagged {
+            let dead = if last_check.elapsed() >= LIVENESS_TICK {
+                last_check = Instant::now();
+                drop(sh);
+                let d = node.reap_dead()?;
+                sh = ctx.lock();
+                d
+            } else {
+                Vec::new()
+            };
+            let mut lost: Vec<(usize, String, bool)> = Vec::new();
+            for (li, link) in sh.links.iter().enumerate() {
                 let id = format!("{:016x}", link.nonce);
-                if dead.iter().any(|d| d.ends_with(&id)) {
+                if let Some(e) = &link.lost {
+                    lost.push((li, e.clone(), false));
+                } else if dead.iter().any(|d| d.ends_with(&id)) {
                     lost.push((li, "its process died".into(), false));
-                } else if link.ready && !link.obs_rx.connected() {
-                    lost.push((li, "it left the run".into(), false));
                 } else if link.busy && link.sent_at.elapsed() > graph.sim_timeout {
                     let e = format!(
                         "no answer within {:.1} s (processes.sim.timeout)",
@@ -807,14 +929,13 @@ fn policy_loop(run_id: &str, config: &RunConfig, prof: &mut Profiler) -> Result<
                     lost.push((li, e, true));
                 }
             }
-            lost.sort_by_key(|l| std::cmp::Reverse(l.0));
-            lost.dedup_by_key(|l| l.0);
-            for (li, reason, kill) in lost.drain(..) {
-                drop_link(&mut links, li, &mut work, &reason, kill);
+            let mut woke = Vec::new();
+            for (li, reason, kill) in lost.into_iter().rev() {
+                woke.push(drop_link(&mut sh, li, &reason, kill).lane);
             }
-            if links.iter().any(|l| l.ready) || work.is_none() {
+            if sh.links.iter().any(|l| l.ready) || sh.work.is_none() {
                 last_served = Instant::now();
-            } else if let Some(w) = sim_wait.filter(|&w| last_served.elapsed() > w) {
+            } else if let Some(w) = graph.sim_wait.filter(|&w| last_served.elapsed() > w) {
                 return Err(RoleError::NoSimulator(format!(
                     "no simulator has served run {run_id} for {:.0} s (processes.external.wait): {} launched, {} seats for simulators started by hand",
                     w.as_secs_f64(),
@@ -822,14 +943,23 @@ fn policy_loop(run_id: &str, config: &RunConfig, prof: &mut Profiler) -> Result<
                     graph.external_seats
                 )));
             }
-            if work.is_none() {
-                hello(&work)?;
+            let idle = sh.work.is_none();
+            let requeued = !woke.is_empty();
+            drop(sh);
+            if idle {
+                hello(None)?;
             }
+            if requeued {
+                // Dropped links' ports go, and their jobs may go to any lane.
+                wake_all()?;
+            }
+            sh = ctx.lock();
         }
 
         // A finished batch goes back to the trainer, in job order.
-        if work.as_ref().is_some_and(|w| w.done == w.results.len()) {
-            let w = work.take().expect("checked");
+        if sh.work.as_ref().is_some_and(|w| w.done == w.results.len()) {
+            let w = sh.work.take().expect("checked");
+            drop(sh);
             let n = w.results.len();
             returns_tx.send(n, |out| {
                 for (o, r) in out.iter_mut().zip(&w.results) {
@@ -850,9 +980,13 @@ fn policy_loop(run_id: &str, config: &RunConfig, prof: &mut Profiler) -> Result<
             woken = u128::MAX;
             continue; // a sample may be waiting already
         }
+        drop(sh);
 
-        let mut listeners = vec![params_rx.listener(), join_rx.listener()];
-        listeners.extend(links.iter().map(|l| l.obs_rx.listener()));
+        let listeners = [
+            params_rx.listener(),
+            join_rx.listener(),
+            control_rx.listener(),
+        ];
         woken = match waiter.wait_which(&listeners, LIVENESS_TICK)? {
             0 => u128::MAX, // the tick: look at everything
             w => w,
@@ -860,65 +994,301 @@ fn policy_loop(run_id: &str, config: &RunConfig, prof: &mut Profiler) -> Result<
     }
 }
 
-struct StepCtx<'a> {
-    policy: &'a Policy,
-    reward: &'a RewardConfig,
-    pool: &'a rayon::ThreadPool,
-    obs_len: usize,
-    act_len: usize,
-    levels: usize,
+/// A lane: serves the links of its seats, computing each simulator's
+/// actions on this thread (pinned to its CPU with `processes.policy.pin`).
+fn lane_loop(ctx: &PolicyCtx<'_>, lane: usize, stop: &AtomicBool) -> Result<(), RoleError> {
+    if ctx.graph.pins() {
+        pin_to_cpu(lane_cpu(lane), "policy");
+    }
+    let node = RunNode::open(ctx.run_id, &format!("policy-lane{lane}"))?;
+    let wake_rx = node.receiver::<u8, u64>(&ctx.lane_channel(lane))?;
+    let control_tx = node.sender_with::<u8, u64>(
+        &ctx.control_channel(),
+        1,
+        Ports {
+            senders: ctx.lanes,
+            receivers: 1,
+        },
+    )?;
+    let waiter = Waiter::new()?;
+    let mut links: Vec<LaneLink> = Vec::new();
+    let mut epoch = 0;
+    let (obs_len, act_len, levels) = (ctx.obs_len, ctx.act_len, ctx.levels);
+    let mut woken: u128 = u128::MAX;
+    loop {
+        if woken & 1 != 0 {
+            while wake_rx.try_receive()?.is_some() {}
+        }
+        // New links, dropped links, a replaced batch, jobs for idle links.
+        let mut sh = ctx.lock();
+        if !sh.shutdown && stop.load(Ordering::SeqCst) {
+            return Ok(());
+        }
+        if sh.shutdown {
+            for l in &links {
+                l.act_tx.send(0, |_| ActHeader {
+                    sim_id: l.seat,
+                    control: control::SHUTDOWN,
+                    step: l.step + 1,
+                    num_slots: l.slots.len() as u32,
+                    action_len: act_len as u32,
+                    ..ActHeader::default()
+                })?;
+            }
+            return Ok(());
+        }
+        if sh.epoch != epoch {
+            epoch = sh.epoch;
+            for s in links.iter_mut().flat_map(|l| l.slots.iter_mut()) {
+                s.job = None;
+            }
+        }
+        links.retain(|l| sh.links.iter().any(|m| m.nonce == l.nonce));
+        for m in sh.links.iter_mut().filter(|m| m.lane == lane) {
+            if links.iter().any(|l| l.nonce == m.nonce) {
+                continue;
+            }
+            let opened = (|| -> Result<LaneLink, IpcError> {
+                Ok(LaneLink {
+                    nonce: m.nonce,
+                    seat: m.seat,
+                    obs_rx: node
+                        .receiver::<f32, ObsHeader>(&session_channel(m.seat, m.session, "obs"))?,
+                    act_tx: node.sender::<f32, ActHeader>(
+                        &session_channel(m.seat, m.session, "act"),
+                        m.num_slots * act_len,
+                    )?,
+                    slots: (0..m.num_slots).map(|_| SlotRun::new(ctx.policy)).collect(),
+                    step: 0,
+                    ready: false,
+                })
+            })();
+            m.sent_at = Instant::now();
+            m.opened = true;
+            match opened {
+                Ok(l) => links.push(l),
+                Err(e) => m.lost = Some(format!("its session's ports could not be opened: {e}")),
+            }
+        }
+        let cmds = sh.commands_for_idle(lane, act_len);
+        let params = sh.work.as_ref().map(|w| (w.header, Arc::clone(&w.params)));
+        drop(sh);
+        for (nonce, mut h) in cmds {
+            let Some(l) = links.iter_mut().find(|l| l.nonce == nonce) else {
+                continue;
+            };
+            if let Some((header, _)) = &params {
+                for (k, slot) in l.slots.iter_mut().enumerate() {
+                    set_job(slot, h.slots[k], header);
+                }
+            }
+            l.step += 1;
+            h.step = l.step;
+            h.policy_done_ns = now_ns();
+            l.act_tx.send(l.slots.len() * act_len, |_| h)?;
+        }
+
+        // Observation batches of this lane's simulators.
+        let mut finished_batch = false;
+        'links: for (li, link) in links.iter_mut().enumerate() {
+            if !(li + 1 >= 127 || woken & (1 << (li + 1)) != 0) {
+                continue;
+            }
+            if link.ready && !link.obs_rx.connected() {
+                flag_lost(ctx, link.nonce, "it left the run".into());
+                finished_batch = true;
+                continue;
+            }
+            while let Some(sample) = link.obs_rx.try_receive()? {
+                let recv_ns = now_ns();
+                let h = *sample.user_header();
+                let n = link.slots.len();
+                if let Err(e) = check_peer(link.obs_rx.channel(), h.version, h.fingerprint) {
+                    flag_lost(ctx, link.nonce, e);
+                    finished_batch = true;
+                    continue 'links;
+                }
+                if h.num_slots as usize != n || h.obs_len as usize != obs_len {
+                    let e = format!(
+                        "it sent {} slots × {} observations, expected {n} × {obs_len}",
+                        h.num_slots, h.obs_len
+                    );
+                    flag_lost(ctx, link.nonce, e);
+                    finished_batch = true;
+                    continue 'links;
+                }
+                // The batch state, under the lock: is there work, is this link still ours.
+                let mut sh = ctx.lock();
+                if sh.epoch != epoch {
+                    epoch = sh.epoch;
+                    for s in link.slots.iter_mut() {
+                        s.job = None;
+                    }
+                }
+                let Some(meta) = sh.links.iter_mut().find(|m| m.nonce == link.nonce) else {
+                    continue 'links;
+                };
+                meta.busy = false;
+                if !meta.ready {
+                    meta.ready = true;
+                    link.ready = true;
+                    continue;
+                }
+                let Some(w) = sh.work.as_ref() else {
+                    continue;
+                };
+                let (header, params) = (w.header, Arc::clone(&w.params));
+                drop(sh);
+                let generation = header.generation;
+                let seat = link.seat;
+                ctx.record(Hop::SimToPolicy, h.sim_sent_ns, recv_ns, seat, generation);
+                let mut reports = h.slots;
+                for (k, slot) in link.slots.iter().enumerate() {
+                    let rep = &mut reports[k];
+                    if rep.kind == slot_kind::IDLE {
+                        continue;
+                    }
+                    if slot.job.is_none() {
+                        // An episode of a dropped batch: forget it.
+                        rep.kind = slot_kind::IDLE;
+                    } else if rep.tag != slot.tag {
+                        let e = format!("slot {k} reports {:?}, expected {:?}", rep.tag, slot.tag);
+                        flag_lost(ctx, link.nonce, e);
+                        finished_batch = true;
+                        continue 'links;
+                    }
+                }
+                let mut cmds = ActHeader {
+                    sim_id: seat,
+                    step: link.step + 1,
+                    num_slots: n as u32,
+                    action_len: act_len as u32,
+                    obs_sent_ns: h.sim_sent_ns,
+                    policy_recv_ns: recv_ns,
+                    ..ActHeader::default()
+                };
+                let nonce = link.nonce;
+                let mut scratch = vec![0.0f32; n * act_len];
+                let step = |acts: &mut [f32], cmds: &mut ActHeader, slots: &mut [SlotRun]| {
+                    let nexts: Vec<Next> = slots
+                        .iter_mut()
+                        .zip(acts.chunks_mut(act_len))
+                        .enumerate()
+                        .map(|(k, (slot, a))| {
+                            let p = slot
+                                .job
+                                .map_or([&[][..]; MAX_LEVELS], |j| params_in(&header, &params, j));
+                            slot.advance(
+                                ctx.policy,
+                                &ctx.config.reward,
+                                &reports[k],
+                                obs_of(sample.payload(), k, obs_len),
+                                a,
+                                &p[..levels],
+                            )
+                        })
+                        .collect();
+                    // Record finished episodes, hand out the next jobs (in slot order).
+                    let mut sh = ctx.lock();
+                    let same = sh
+                        .work
+                        .as_ref()
+                        .is_some_and(|w| w.header.same_batch(&header))
+                        && sh.epoch == epoch;
+                    let mut continuing = false;
+                    let Some(meta_i) = sh.links.iter().position(|m| m.nonce == nonce) else {
+                        return (false, false);
+                    };
+                    let sh = &mut *sh;
+                    for (k, (slot, next)) in slots.iter_mut().zip(nexts).enumerate() {
+                        let w = sh.work.as_mut().filter(|_| same);
+                        let cmd = match (next, w) {
+                            (_, None) => {
+                                slot.job = None;
+                                SlotCommand::default()
+                            }
+                            (Next::Step, Some(_)) => SlotCommand {
+                                kind: slot_kind::STEP,
+                                reserved: 0,
+                                seed: 0,
+                                tag: slot.tag,
+                            },
+                            (Next::Finished(r), Some(w)) => {
+                                if let Some(j) = slot.job.take() {
+                                    w.results[j] = Some(r);
+                                    w.done += 1;
+                                }
+                                let c = w.assign(&mut sh.links[meta_i].jobs[k]);
+                                set_job(slot, c, &w.header);
+                                c
+                            }
+                            (Next::Idle, Some(w)) => {
+                                let c = w.assign(&mut sh.links[meta_i].jobs[k]);
+                                set_job(slot, c, &w.header);
+                                c
+                            }
+                        };
+                        continuing |= cmd.kind != slot_kind::IDLE;
+                        sh.links[meta_i].jobs[k] = slot.job;
+                        cmds.slots[k] = cmd;
+                    }
+                    let done = sh.work.as_ref().is_some_and(|w| w.done == w.results.len());
+                    let meta = &mut sh.links[meta_i];
+                    if continuing {
+                        meta.busy = true;
+                        meta.sent_at = Instant::now();
+                    }
+                    (continuing, done)
+                };
+                let (continuing, done) = step(&mut scratch, &mut cmds, &mut link.slots);
+                let done_ns = now_ns();
+                ctx.record(Hop::PolicyCompute, recv_ns, done_ns, seat, generation);
+                if continuing {
+                    link.step += 1;
+                    cmds.policy_done_ns = done_ns;
+                    link.act_tx.send(n * act_len, |acts| {
+                        acts.copy_from_slice(&scratch);
+                        cmds
+                    })?;
+                }
+                if done {
+                    finished_batch = true;
+                }
+            }
+        }
+        if finished_batch {
+            control_tx.send(0, |_| 0)?;
+        }
+
+        let mut listeners = vec![wake_rx.listener()];
+        listeners.extend(links.iter().map(|l| l.obs_rx.listener()));
+        woken = match waiter.wait_which(&listeners, LIVENESS_TICK)? {
+            0 => u128::MAX,
+            w => w,
+        };
+    }
 }
 
-impl StepCtx<'_> {
-    /// Advances every slot of one simulator (in parallel over the pool), then
-    /// records finished episodes and hands out the next jobs (in slot order,
-    /// so the schedule does not depend on thread timing).
-    fn step(
-        &self,
-        slots: &mut [SlotRun],
-        w: &mut Work,
-        reports: &[SlotReport],
-        obs: &[f32],
-        acts: &mut [f32],
-        cmds: &mut ActHeader,
-    ) {
-        let wr = &*w;
-        let nexts: Vec<Next> = self.pool.install(|| {
-            slots
-                .par_iter_mut()
-                .zip(acts.par_chunks_mut(self.act_len))
-                .enumerate()
-                .map(|(k, (slot, a))| {
-                    let params = slot.job.map_or([&[][..]; MAX_LEVELS], |j| wr.params_of(j));
-                    slot.advance(
-                        self.policy,
-                        self.reward,
-                        &reports[k],
-                        &obs[k * self.obs_len..(k + 1) * self.obs_len],
-                        a,
-                        &params[..self.levels],
-                    )
-                })
-                .collect()
-        });
-        for (k, (slot, next)) in slots.iter_mut().zip(nexts).enumerate() {
-            cmds.slots[k] = match next {
-                Next::Step => SlotCommand {
-                    kind: slot_kind::STEP,
-                    reserved: 0,
-                    seed: 0,
-                    tag: slot.tag,
-                },
-                Next::Finished(r) => {
-                    if let Some(j) = slot.job.take() {
-                        w.results[j] = Some(r);
-                        w.done += 1;
-                    }
-                    w.assign(slot)
-                }
-                Next::Idle => w.assign(slot),
-            };
-        }
+/// Row `k` of an observation batch.
+fn obs_of(obs: &[f32], k: usize, obs_len: usize) -> &[f32] {
+    &obs[k * obs_len..(k + 1) * obs_len]
+}
+
+/// Marks a link broken for the control thread (which drops it and requeues its jobs).
+fn flag_lost(ctx: &PolicyCtx<'_>, nonce: u64, reason: String) {
+    if let Some(m) = ctx.lock().links.iter_mut().find(|m| m.nonce == nonce) {
+        m.lost.get_or_insert(reason);
+    }
+}
+
+/// Keeps a lane's slot in step with the job a command gives it.
+fn set_job(slot: &mut SlotRun, cmd: SlotCommand, header: &ParamsHeader) {
+    if cmd.kind == slot_kind::RESET {
+        let eps = header.episodes_per_set as usize;
+        slot.job = Some(cmd.tag.set as usize * eps + cmd.tag.episode as usize);
+        slot.tag = cmd.tag;
+    } else if cmd.kind == slot_kind::IDLE {
+        slot.job = None;
     }
 }
 

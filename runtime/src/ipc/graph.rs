@@ -39,8 +39,13 @@ pub struct ProcessGraph {
     pub simulators: usize,
     /// Environment slots per launched simulator.
     pub slots: usize,
-    /// Threads of the policy process.
+    /// Threads (lanes) of the policy process; lane `k` serves the simulators
+    /// of seats `k, k + threads, ...`.
     pub policy_threads: usize,
+    /// Pin policy lane `k` and the launched simulators it serves to CPU
+    /// `k mod cores` (`processes.policy.pin`, default true; in effect only
+    /// with at least as many lanes as cores, see [`ProcessGraph::pins`]).
+    pub pin: bool,
     /// How long a simulator may take to answer one action batch.
     pub sim_timeout: Duration,
     /// Seats for simulators started by hand (seats `simulators..simulators + external_seats`).
@@ -56,6 +61,14 @@ pub struct ProcessGraph {
 }
 
 impl ProcessGraph {
+    /// True when lanes and launched simulators are pinned: `pin` is on and
+    /// the policy has a lane for every core (with fewer, pinning would leave
+    /// cores unused).
+    pub fn pins(&self) -> bool {
+        let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
+        self.pin && self.policy_threads >= cores
+    }
+
     /// All seats: launched simulators first, then external ones.
     pub fn seats(&self) -> usize {
         self.simulators + self.external_seats
@@ -245,8 +258,18 @@ impl ProcessGraph {
         let restart_window =
             Duration::from_secs_f64(seconds(table, "", "restart_window", 60.0, 1.0)?);
         let policy = roles.get("policy").copied().unwrap_or(&empty);
-        known_keys(policy, "policy", &["threads"])?;
+        known_keys(policy, "policy", &["threads", "pin"])?;
         let policy_threads = uint(policy, "policy", "threads", Some(1))?;
+        let pin = match policy.get("pin") {
+            None => true,
+            Some(toml::Value::Boolean(b)) => *b,
+            Some(other) => {
+                return Err(GraphError(format!(
+                    "processes.policy.pin must be true or false, not {}",
+                    other.type_str()
+                )))
+            }
+        };
         known_keys(
             roles.get("trainer").copied().unwrap_or(&empty),
             "trainer",
@@ -256,6 +279,7 @@ impl ProcessGraph {
             simulators,
             slots,
             policy_threads,
+            pin,
             sim_timeout,
             external_seats,
             sim_wait,
