@@ -128,13 +128,31 @@ pub fn faults_suite(opts: &ClusteringBench, log: &mut BenchLog) -> anyhow::Resul
         &probe,
         &tmp.path().join("probe.err"),
     )?;
-    let t0 = Instant::now();
     let st = w.child.wait()?;
     if !st.success() {
         bail!("fgrl launch {}: {st}\n{}", opts.config.display(), w.text());
     }
-    let per_gen = t0.elapsed().as_secs_f64() / 3.0;
-    let generations = ((span / per_gen).ceil() as u64).max(10);
+    // Seconds per generation from the probe's own figures (its process time
+    // includes start-up, which would make the runs too short for every
+    // kill), with a quarter more generations as margin for the kills' cost.
+    let text = std::fs::read_to_string(probe.join(crate::train::files::METRICS))?;
+    let walls: Vec<f64> = {
+        let mut lines = text.lines();
+        let header: Vec<&str> = lines
+            .next()
+            .context("empty probe metrics")?
+            .split(',')
+            .collect();
+        let col = header
+            .iter()
+            .position(|h| *h == "wall_seconds")
+            .context("wall_seconds")?;
+        lines
+            .filter_map(|l| l.split(',').nth(col)?.parse().ok())
+            .collect()
+    };
+    let per_gen = walls.iter().sum::<f64>() / walls.len().max(1) as f64;
+    let generations = ((1.25 * span / per_gen.max(1e-3)).ceil() as u64).max(10);
     let sets = vec![
         format!("run.generations={generations}"),
         "processes.sim.count=2".into(),
