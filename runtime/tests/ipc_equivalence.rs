@@ -73,7 +73,7 @@ fn figures(dir: &Path) -> Vec<String> {
 }
 
 #[test]
-fn launch_matches_train_with_one_and_two_simulators_side_by_side() {
+fn launch_matches_train_with_one_two_and_three_simulators_side_by_side() {
     let tmp = tempfile::tempdir().unwrap();
     let d = |n: &str| tmp.path().join(n);
     for seed in [1, 2] {
@@ -107,7 +107,15 @@ fn launch_matches_train_with_one_and_two_simulators_side_by_side() {
         "launch",
     );
     assert_eq!(figures(&d("one-b")), figures(&d("train1")));
-    for dir in ["one", "two", "one-b"] {
+    // Three simulators on the policy's two lanes: one lane serves two.
+    ok(
+        launch(&small(2), 3, 2, &d("three"))
+            .wait_with_output()
+            .unwrap(),
+        "launch with 3 simulators",
+    );
+    assert_eq!(figures(&d("three")), figures(&d("train2")));
+    for dir in ["one", "two", "one-b", "three"] {
         let status = std::fs::read_to_string(d(dir).join("run.json")).unwrap();
         assert!(status.contains("finished"), "{status}");
         assert!(d(dir).join("best.json").exists() && d(dir).join("checkpoint.msgpack").exists());

@@ -305,6 +305,16 @@ mod tests {
         assert_eq!((g.simulators, g.slots, g.policy_threads), (2, 4, 1));
         assert_eq!(g.sim_timeout, Duration::from_secs(30));
         assert_eq!((g.external_seats, g.max_restarts), (0, 5));
+        // Pinning is on by default, in effect only with a lane per core.
+        assert!(g.pin);
+        let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
+        assert_eq!(g.pins(), cores == 1);
+        let many = format!(
+            "[processes.sim]\ncount = 2\nslots = 4\n[processes.policy]\nthreads = {cores}\n"
+        );
+        assert!(parse(&many).unwrap().pins());
+        let off = format!("{many}pin = false\n");
+        assert!(!parse(&off).unwrap().pins());
         let g = parse(
             "[processes]\nmax_restarts = 2\n[processes.external]\ncount = 2\nwait = 0\ncommand = [\"sh\", \"x\"]\n",
         )
@@ -358,6 +368,10 @@ mod tests {
             (
                 "[processes.sim]\ncount = 1\nslots = 2\n[processes.policy]\nthreads = 0\n",
                 "processes.policy.threads",
+            ),
+            (
+                "[processes.sim]\ncount = 1\nslots = 2\n[processes.policy]\npin = 1\n",
+                "processes.policy.pin",
             ),
         ] {
             let msg = parse(text).unwrap_err().to_string();
