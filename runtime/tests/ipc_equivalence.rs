@@ -99,22 +99,15 @@ fn launch_matches_train_with_one_two_and_three_simulators_side_by_side() {
     assert_eq!(figures(&d("one")), figures(&d("train1")));
     assert_eq!(figures(&d("two")), figures(&d("train2")));
     assert_ne!(figures(&d("train1")), figures(&d("train2")), "seeds differ");
-    // The other way round, one at a time.
-    ok(
-        launch(&small(1), 2, 3, &d("one-b"))
+    // One at a time: seed 1 on two simulators, and seed 2 on three (the
+    // policy's two lanes: one serves two simulators).
+    for (seed, sims, slots, dir) in [(1, 2, 3, "one-b"), (2, 3, 2, "three")] {
+        let o = launch(&small(seed), sims, slots, &d(dir))
             .wait_with_output()
-            .unwrap(),
-        "launch",
-    );
-    assert_eq!(figures(&d("one-b")), figures(&d("train1")));
-    // Three simulators on the policy's two lanes: one lane serves two.
-    ok(
-        launch(&small(2), 3, 2, &d("three"))
-            .wait_with_output()
-            .unwrap(),
-        "launch with 3 simulators",
-    );
-    assert_eq!(figures(&d("three")), figures(&d("train2")));
+            .unwrap();
+        ok(o, &format!("launch with {sims} simulators"));
+        assert_eq!(figures(&d(dir)), figures(&d(&format!("train{seed}"))));
+    }
     for dir in ["one", "two", "one-b", "three"] {
         let status = std::fs::read_to_string(d(dir).join("run.json")).unwrap();
         assert!(status.contains("finished"), "{status}");
