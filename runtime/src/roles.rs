@@ -1043,7 +1043,12 @@ fn lane_loop(ctx: &PolicyCtx<'_>, lane: usize, stop: &AtomicBool) -> Result<(), 
                 s.job = None;
             }
         }
+        let before = links.len();
         links.retain(|l| sh.links.iter().any(|m| m.nonce == l.nonce));
+        if links.len() != before {
+            // The woken bits were for the old list: look at every link.
+            woken = u128::MAX;
+        }
         for m in sh.links.iter_mut().filter(|m| m.lane == lane) {
             if links.iter().any(|l| l.nonce == m.nonce) {
                 continue;
