@@ -252,12 +252,13 @@ pub fn launch_cmd(a: LaunchArgs) -> Result<i32> {
         ),
     };
     eprintln!(
-        "fgrl launch: run {} in {}: {} simulator process(es) × {} slots{external}, policy with {} thread(s), trainer",
+        "fgrl launch: run {} in {}: {} simulator process(es) × {} slots{external}, policy with {} lane(s){}, trainer",
         plan.run_id,
         plan.run_dir.display(),
         g.simulators,
         g.slots,
-        g.policy_threads
+        g.policy_threads,
+        if g.pins() { " (pinned, one CPU each)" } else { "" }
     );
     let stop = Arc::new(AtomicBool::new(false));
     let s = stop.clone();

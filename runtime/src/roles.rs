@@ -358,7 +358,7 @@ impl Shared {
     /// Hands jobs to a lane's links whose slots are all free, spread evenly
     /// over every free link of the run (a batch smaller than the slots, e.g.
     /// an evaluation, still runs on every simulator). Returns, per link
-    /// served, the index into `links` and its command header.
+    /// served, its nonce and its command header.
     fn commands_for_idle(&mut self, lane: usize, act_len: usize) -> Vec<(u64, ActHeader)> {
         let Some(w) = self.work.as_mut() else {
             return Vec::new();

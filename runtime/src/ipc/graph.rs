@@ -13,7 +13,8 @@
 //! wait = 300     # seconds the run waits while no simulator is connected (0: forever)
 //! command = ["python3", "my_sim.py"]   # optional: `fgrl launch` starts and supervises it
 //! [processes.policy]
-//! threads = 1    # threads of the policy process
+//! threads = 1    # lanes of the policy process: lane k serves seats k, k + threads, ...
+//! pin = true     # with a lane per core: lane k and its simulators on CPU k
 //! [processes.trainer]
 //! ```
 //!
