@@ -358,8 +358,12 @@ impl Shared {
     /// Hands jobs to a lane's links whose slots are all free, spread evenly
     /// over every free link of the run (a batch smaller than the slots, e.g.
     /// an evaluation, still runs on every simulator). Returns, per link
-    /// served, its nonce and its command header.
-    fn commands_for_idle(&mut self, lane: usize, act_len: usize) -> Vec<(u64, ActHeader)> {
+    /// served, its nonce, its command header and its slots' jobs.
+    fn commands_for_idle(
+        &mut self,
+        lane: usize,
+        act_len: usize,
+    ) -> Vec<(u64, ActHeader, Vec<Option<usize>>)> {
         let Some(w) = self.work.as_mut() else {
             return Vec::new();
         };
@@ -379,12 +383,7 @@ impl Shared {
             if !w.queued() {
                 break;
             }
-            let mut h = ActHeader {
-                sim_id: link.seat,
-                num_slots: link.num_slots as u32,
-                action_len: act_len as u32,
-                ..ActHeader::default()
-            };
+            let mut h = act_header(link.seat, 0, link.num_slots, act_len);
             for k in 0..link.num_slots {
                 h.slots[k] = if k < quota {
                     w.assign(&mut link.jobs[k])
@@ -395,7 +394,7 @@ impl Shared {
             }
             link.busy = true;
             link.sent_at = Instant::now();
-            out.push((link.nonce, h));
+            out.push((link.nonce, h, link.jobs.clone()));
         }
         out
     }
@@ -411,6 +410,32 @@ struct LaneLink {
     step: u64,
     /// Its all-idle first batch arrived.
     ready: bool,
+    /// The batch epoch its slots' jobs belong to.
+    epoch: u64,
+}
+
+impl LaneLink {
+    /// A replaced batch (a restarted trainer's, `epoch` bumped): the slots
+    /// forget their jobs, so reports of its episodes are ignored.
+    fn follow(&mut self, epoch: u64) {
+        if self.epoch != epoch {
+            self.epoch = epoch;
+            for s in &mut self.slots {
+                s.job = None;
+            }
+        }
+    }
+}
+
+/// The header of an action batch for the simulator of `seat`.
+fn act_header(seat: u32, step: u64, num_slots: usize, act_len: usize) -> ActHeader {
+    ActHeader {
+        sim_id: seat,
+        step,
+        num_slots: num_slots as u32,
+        action_len: act_len as u32,
+        ..ActHeader::default()
+    }
 }
 
 /// What the policy knows about the agent simulators must declare.
@@ -1012,7 +1037,6 @@ fn lane_loop(ctx: &PolicyCtx<'_>, lane: usize, stop: &AtomicBool) -> Result<(), 
     )?;
     let waiter = Waiter::new()?;
     let mut links: Vec<LaneLink> = Vec::new();
-    let mut epoch = 0;
     let (obs_len, act_len, levels) = (ctx.obs_len, ctx.act_len, ctx.levels);
     let mut woken: u128 = u128::MAX;
     loop {
@@ -1027,21 +1051,14 @@ fn lane_loop(ctx: &PolicyCtx<'_>, lane: usize, stop: &AtomicBool) -> Result<(), 
         if sh.shutdown {
             for l in &links {
                 l.act_tx.send(0, |_| ActHeader {
-                    sim_id: l.seat,
                     control: control::SHUTDOWN,
-                    step: l.step + 1,
-                    num_slots: l.slots.len() as u32,
-                    action_len: act_len as u32,
-                    ..ActHeader::default()
+                    ..act_header(l.seat, l.step + 1, l.slots.len(), act_len)
                 })?;
             }
             return Ok(());
         }
-        if sh.epoch != epoch {
-            epoch = sh.epoch;
-            for s in links.iter_mut().flat_map(|l| l.slots.iter_mut()) {
-                s.job = None;
-            }
+        for l in &mut links {
+            l.follow(sh.epoch);
         }
         let before = links.len();
         links.retain(|l| sh.links.iter().any(|m| m.nonce == l.nonce));
@@ -1049,6 +1066,7 @@ fn lane_loop(ctx: &PolicyCtx<'_>, lane: usize, stop: &AtomicBool) -> Result<(), 
             // The woken bits were for the old list: look at every link.
             woken = u128::MAX;
         }
+        let sh_epoch = sh.epoch;
         for m in sh.links.iter_mut().filter(|m| m.lane == lane) {
             if links.iter().any(|l| l.nonce == m.nonce) {
                 continue;
@@ -1066,6 +1084,7 @@ fn lane_loop(ctx: &PolicyCtx<'_>, lane: usize, stop: &AtomicBool) -> Result<(), 
                     slots: (0..m.num_slots).map(|_| SlotRun::new(ctx.policy)).collect(),
                     step: 0,
                     ready: false,
+                    epoch: sh_epoch,
                 })
             })();
             m.sent_at = Instant::now();
@@ -1076,16 +1095,13 @@ fn lane_loop(ctx: &PolicyCtx<'_>, lane: usize, stop: &AtomicBool) -> Result<(), 
             }
         }
         let cmds = sh.commands_for_idle(lane, act_len);
-        let params = sh.work.as_ref().map(|w| (w.header, Arc::clone(&w.params)));
         drop(sh);
-        for (nonce, mut h) in cmds {
+        for (nonce, mut h, jobs) in cmds {
             let Some(l) = links.iter_mut().find(|l| l.nonce == nonce) else {
                 continue;
             };
-            if let Some((header, _)) = &params {
-                for (k, slot) in l.slots.iter_mut().enumerate() {
-                    set_job(slot, h.slots[k], header);
-                }
+            for ((slot, &cmd), job) in l.slots.iter_mut().zip(&h.slots).zip(jobs) {
+                set_job(slot, cmd, job);
             }
             l.step += 1;
             h.step = l.step;
@@ -1124,12 +1140,7 @@ fn lane_loop(ctx: &PolicyCtx<'_>, lane: usize, stop: &AtomicBool) -> Result<(), 
                 }
                 // The batch state, under the lock: is there work, is this link still ours.
                 let mut sh = ctx.lock();
-                if sh.epoch != epoch {
-                    epoch = sh.epoch;
-                    for s in link.slots.iter_mut() {
-                        s.job = None;
-                    }
-                }
+                link.follow(sh.epoch);
                 let Some(meta) = sh.links.iter_mut().find(|m| m.nonce == link.nonce) else {
                     continue 'links;
                 };
@@ -1164,15 +1175,11 @@ fn lane_loop(ctx: &PolicyCtx<'_>, lane: usize, stop: &AtomicBool) -> Result<(), 
                     }
                 }
                 let mut cmds = ActHeader {
-                    sim_id: seat,
-                    step: link.step + 1,
-                    num_slots: n as u32,
-                    action_len: act_len as u32,
                     obs_sent_ns: h.sim_sent_ns,
                     policy_recv_ns: recv_ns,
-                    ..ActHeader::default()
+                    ..act_header(seat, link.step + 1, n, act_len)
                 };
-                let nonce = link.nonce;
+                let (nonce, epoch) = (link.nonce, link.epoch);
                 let mut scratch = vec![0.0f32; n * act_len];
                 let step = |acts: &mut [f32], cmds: &mut ActHeader, slots: &mut [SlotRun]| {
                     let nexts: Vec<Next> = slots
@@ -1224,12 +1231,12 @@ fn lane_loop(ctx: &PolicyCtx<'_>, lane: usize, stop: &AtomicBool) -> Result<(), 
                                     w.done += 1;
                                 }
                                 let c = w.assign(&mut sh.links[meta_i].jobs[k]);
-                                set_job(slot, c, &w.header);
+                                set_job(slot, c, sh.links[meta_i].jobs[k]);
                                 c
                             }
                             (Next::Idle, Some(w)) => {
                                 let c = w.assign(&mut sh.links[meta_i].jobs[k]);
-                                set_job(slot, c, &w.header);
+                                set_job(slot, c, sh.links[meta_i].jobs[k]);
                                 c
                             }
                         };
@@ -1286,14 +1293,11 @@ fn flag_lost(ctx: &PolicyCtx<'_>, nonce: u64, reason: String) {
     }
 }
 
-/// Keeps a lane's slot in step with the job a command gives it.
-fn set_job(slot: &mut SlotRun, cmd: SlotCommand, header: &ParamsHeader) {
+/// Gives a lane's slot the job recorded for it and, with a reset, its tag.
+fn set_job(slot: &mut SlotRun, cmd: SlotCommand, job: Option<usize>) {
+    slot.job = job;
     if cmd.kind == slot_kind::RESET {
-        let eps = header.episodes_per_set as usize;
-        slot.job = Some(cmd.tag.set as usize * eps + cmd.tag.episode as usize);
         slot.tag = cmd.tag;
-    } else if cmd.kind == slot_kind::IDLE {
-        slot.job = None;
     }
 }
 
