@@ -27,7 +27,7 @@ use std::time::{Duration, Instant};
 use anyhow::{bail, Context};
 
 use crate::bench::{BenchLog, ClusteringBench};
-use crate::bench_runtime::fgrl_command;
+use crate::bench_runtime::{fgrl_command, metrics_column};
 use crate::metrics::without_timing;
 use crate::train::median;
 
@@ -135,22 +135,7 @@ pub fn faults_suite(opts: &ClusteringBench, log: &mut BenchLog) -> anyhow::Resul
     // Seconds per generation from the probe's own figures (its process time
     // includes start-up, which would make the runs too short for every
     // kill), with a quarter more generations as margin for the kills' cost.
-    let text = std::fs::read_to_string(probe.join(crate::train::files::METRICS))?;
-    let walls: Vec<f64> = {
-        let mut lines = text.lines();
-        let header: Vec<&str> = lines
-            .next()
-            .context("empty probe metrics")?
-            .split(',')
-            .collect();
-        let col = header
-            .iter()
-            .position(|h| *h == "wall_seconds")
-            .context("wall_seconds")?;
-        lines
-            .filter_map(|l| l.split(',').nth(col)?.parse().ok())
-            .collect()
-    };
+    let walls = metrics_column(&probe, "wall_seconds")?;
     let per_gen = walls.iter().sum::<f64>() / walls.len().max(1) as f64;
     let generations = ((1.25 * span / per_gen.max(1e-3)).ceil() as u64).max(10);
     let sets = vec![

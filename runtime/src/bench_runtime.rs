@@ -211,18 +211,15 @@ fn python_sims(
         s.push("processes.external.count=2".into());
         let out = tmp.join(format!("python-{name}"));
         let stats = tmp.join(format!("py-{name}-{{seat}}.json"));
-        let o = fgrl_command("launch", config, &s, &out)?
-            .env("FGRL_SIM_STATS_JSON", &stats)
-            .output()
-            .context("fgrl launch (Python simulators)")?;
-        if !o.status.success() {
-            bail!(
-                "fgrl launch {} with {name} Python simulators: {}\n{}",
-                config.display(),
-                o.status,
-                String::from_utf8_lossy(&o.stderr)
-            );
-        }
+        let mut cmd = fgrl_command("launch", config, &s, &out)?;
+        cmd.env("FGRL_SIM_STATS_JSON", &stats);
+        run_checked(
+            cmd,
+            &format!(
+                "fgrl launch {} with {name} Python simulators",
+                config.display()
+            ),
+        )?;
         let steps = throughput(&out)?;
         let key = |k: &str| format!("runtime.python.{name}.{k}");
         log.record(&key("launch_env_steps_per_second"), steps, "steps/s");
@@ -318,13 +315,18 @@ pub(crate) fn fgrl_command(
 }
 
 fn run_fgrl(sub: &str, config: &Path, sets: &[String], out: &Path) -> anyhow::Result<()> {
-    let o = fgrl_command(sub, config, sets, out)?
-        .output()
-        .with_context(|| format!("fgrl {sub}"))?;
+    run_checked(
+        fgrl_command(sub, config, sets, out)?,
+        &format!("fgrl {sub} {}", config.display()),
+    )
+}
+
+/// Runs `cmd` to its end; a failure carries `what`, the status and its stderr.
+fn run_checked(mut cmd: Command, what: &str) -> anyhow::Result<()> {
+    let o = cmd.output().with_context(|| what.to_string())?;
     if !o.status.success() {
         bail!(
-            "fgrl {sub} {}: {}\n{}",
-            config.display(),
+            "{what}: {}\n{}",
             o.status,
             String::from_utf8_lossy(&o.stderr)
         );
@@ -376,17 +378,7 @@ fn measure_cpu(f: impl FnOnce() -> anyhow::Result<()>, dir: &Path) -> anyhow::Re
     let (cpu0, t0) = (children_cpu_seconds(), std::time::Instant::now());
     f()?;
     let (cpu, wall) = (children_cpu_seconds() - cpu0, t0.elapsed().as_secs_f64());
-    let text = std::fs::read_to_string(dir.join(crate::train::files::METRICS))?;
-    let mut lines = text.lines();
-    let header: Vec<&str> = lines.next().context("empty metrics")?.split(',').collect();
-    let col = header
-        .iter()
-        .position(|h| *h == "env_steps")
-        .context("env_steps")?;
-    let mut steps = 0.0;
-    for l in lines {
-        steps += l.split(',').nth(col).context("short row")?.parse::<f64>()?;
-    }
+    let steps = metrics_column(dir, "env_steps")?.iter().sum();
     Ok(CpuUse {
         cpu_s: cpu,
         wall_s: wall,
@@ -394,19 +386,39 @@ fn measure_cpu(f: impl FnOnce() -> anyhow::Result<()>, dir: &Path) -> anyhow::Re
     })
 }
 
+/// One column of a run folder's `metrics.csv`, a value per generation.
+pub(crate) fn metrics_column(dir: &Path, name: &str) -> anyhow::Result<Vec<f64>> {
+    let path = dir.join(crate::train::files::METRICS);
+    let text = std::fs::read_to_string(&path).with_context(|| path.display().to_string())?;
+    let mut lines = text.lines();
+    let header: Vec<&str> = lines
+        .next()
+        .with_context(|| format!("{}: empty", path.display()))?
+        .split(',')
+        .collect();
+    let col = header
+        .iter()
+        .position(|h| *h == name)
+        .with_context(|| format!("{}: no column {name}", path.display()))?;
+    lines
+        .map(|l| {
+            let v = l
+                .split(',')
+                .nth(col)
+                .with_context(|| format!("{}: short row", path.display()))?;
+            Ok(v.parse::<f64>()?)
+        })
+        .collect()
+}
+
 /// Env steps per second of a run folder's generations after the first.
 fn throughput(dir: &Path) -> anyhow::Result<f64> {
-    let text = std::fs::read_to_string(dir.join(crate::train::files::METRICS))?;
-    let mut lines = text.lines();
-    let header: Vec<&str> = lines.next().context("empty metrics")?.split(',').collect();
-    let col = |n: &str| header.iter().position(|h| *h == n).context(n.to_string());
-    let (steps, wall) = (col("env_steps")?, col("wall_seconds")?);
-    let (mut s, mut w) = (0.0, 0.0);
-    for l in lines.skip(1) {
-        let v: Vec<&str> = l.split(',').collect();
-        s += v[steps].parse::<f64>()?;
-        w += v[wall].parse::<f64>()?;
-    }
+    let (steps, wall) = (
+        metrics_column(dir, "env_steps")?,
+        metrics_column(dir, "wall_seconds")?,
+    );
+    let s: f64 = steps.iter().skip(1).sum();
+    let w: f64 = wall.iter().skip(1).sum();
     if w <= 0.0 {
         bail!("{}: fewer than 2 generations", dir.display());
     }
