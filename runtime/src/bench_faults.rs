@@ -132,12 +132,14 @@ pub fn faults_suite(opts: &ClusteringBench, log: &mut BenchLog) -> anyhow::Resul
     if !st.success() {
         bail!("fgrl launch {}: {st}\n{}", opts.config.display(), w.text());
     }
-    // Seconds per generation from the probe's own figures (its process time
-    // includes start-up, which would make the runs too short for every
-    // kill), with a quarter more generations as margin for the kills' cost.
+    // Seconds per generation from the probe's own figures, the first
+    // generation left out (its process time includes start-up, and its first
+    // generation warms up: either makes the runs too short for every kill),
+    // with half as many generations again as margin for the kills' cost.
     let walls = metrics_column(&probe, "wall_seconds")?;
-    let per_gen = walls.iter().sum::<f64>() / walls.len().max(1) as f64;
-    let generations = ((1.25 * span / per_gen.max(1e-3)).ceil() as u64).max(10);
+    let later = &walls[1.min(walls.len())..];
+    let per_gen = later.iter().sum::<f64>() / later.len().max(1) as f64;
+    let generations = ((1.5 * span / per_gen.max(1e-3)).ceil() as u64).max(10);
     let sets = vec![
         format!("run.generations={generations}"),
         "processes.sim.count=2".into(),
