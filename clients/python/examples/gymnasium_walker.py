@@ -56,7 +56,7 @@ import numpy as np
 import gymnasium as gym
 import mujoco
 
-from fgrl_client import AgentSpec, FgrlError, Simulator, Stopped, morphology
+from fgrl_client import AgentSpec, Simulator, morphology
 
 MORPHOLOGY = "walker_7_main"
 #: Gymnasium body of each walker_7_main node.
@@ -189,6 +189,7 @@ class Limbs:
     def limit(self) -> int:
         if self.fixed is None and self.sim is not None and self.sim.run_max_steps:
             self.max_steps = self.sim.run_max_steps
+            self.sim.stats.info["max_steps"] = self.max_steps
         return self.max_steps
 
 
@@ -228,23 +229,11 @@ def main(argv=None) -> int:
     agent = AgentSpec(morphology=MORPHOLOGY, name=a.name, max_steps=limits.max_steps)
     sim = Simulator(agent, slots=a.slots, run_id=a.run_id, seat=a.seat, join_timeout=a.join_timeout)
     limits.sim = sim
-    sim.stats.info.update(env="Walker2d-v5", gymnasium=gym.__version__, mujoco=mujoco.__version__)
-    code = 0
-    try:
-        sim.serve([Slot(limits, k) for k in range(a.slots)])
-    except Stopped:
-        code = 130
-    except FgrlError as e:
-        print(f"gymnasium_walker: {e}", file=sys.stderr)
-        code = 2
-    finally:
-        sim.stats.info["max_steps"] = limits.max_steps
-        if a.stats_json:
-            path = sim.stats.write_json(a.stats_json, seat=sim.seat_given if sim.session else a.seat)
-            print(f"gymnasium_walker: stats in {path}", file=sys.stderr)
-        if a.print_stats:
-            print(sim.stats.format(), file=sys.stderr)
-    return code
+    sim.stats.info.update(
+        env="Walker2d-v5", gymnasium=gym.__version__, mujoco=mujoco.__version__, max_steps=limits.max_steps
+    )
+    slots = [Slot(limits, k) for k in range(a.slots)]
+    return sim.run(slots, "gymnasium_walker", a.stats_json, a.print_stats, seat=a.seat)
 
 
 if __name__ == "__main__":

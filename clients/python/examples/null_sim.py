@@ -15,7 +15,7 @@ import sys
 
 import numpy as np
 
-from fgrl_client import AgentSpec, FgrlError, Simulator, Stopped, morphology
+from fgrl_client import AgentSpec, Simulator, morphology
 
 class NullWalker:
     """The time limit is --max-steps, else the run's env.max_steps (from the
@@ -52,20 +52,7 @@ def main():
     a = ap.parse_args()
     sim = Simulator(AgentSpec(morphology="walker_7_main", name="null-walker", max_steps=a.max_steps or 0),
                     slots=a.slots, run_id=a.run_id)
-    code = 0
-    try:
-        sim.serve([NullWalker(sim, a.max_steps) for _ in range(a.slots)])
-    except Stopped:
-        code = 130
-    except FgrlError as e:
-        print(f"null_sim: {e}", file=sys.stderr)
-        code = 2
-    finally:
-        if a.stats_json:
-            sim.stats.write_json(a.stats_json, seat=sim.seat_given)
-        if a.print_stats:
-            print(sim.stats.format(), file=sys.stderr)
-    return code
+    return sim.run([NullWalker(sim, a.max_steps) for _ in range(a.slots)], "null_sim", a.stats_json, a.print_stats)
 
 
 if __name__ == "__main__":

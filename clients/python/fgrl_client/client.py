@@ -37,6 +37,7 @@ import iceoryx2 as iox2
 
 from . import protocol as p
 from .errors import (
+    FgrlError,
     IceoryxError,
     PolicyGone,
     ProtocolError,
@@ -909,6 +910,35 @@ class Simulator:
             self.close()
 
     # ---------------------------------------------------------------- serve
+
+    def run(
+        self,
+        envs: Sequence,
+        prog: str,
+        stats_json: Optional[str] = None,
+        print_stats: bool = False,
+        seat: Optional[int] = None,
+    ) -> int:
+        """:meth:`serve` as a program's main part; returns its exit status: 0
+        when the run is over, 130 when stopped by a signal, 2 on an fgrl error
+        (printed after ``prog``). On the way out the stats go to
+        ``stats_json`` (see :meth:`Stats.write_json`; ``seat`` names the file
+        when the simulator never joined) and, with ``print_stats``, to stderr."""
+        code = 0
+        try:
+            self.serve(envs)
+        except Stopped:
+            code = 130
+        except FgrlError as e:
+            print(f"{prog}: {e}", file=sys.stderr)
+            code = 2
+        finally:
+            if stats_json:
+                path = self.stats.write_json(stats_json, seat=self.seat_given if self.session else seat)
+                print(f"{prog}: stats in {path}", file=sys.stderr)
+            if print_stats:
+                print(self.stats.format(), file=sys.stderr)
+        return code
 
     def serve(self, envs: Sequence) -> Stats:
         """Serves ``envs`` (one per slot) until the run is over; returns the stats.
