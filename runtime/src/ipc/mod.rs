@@ -9,9 +9,9 @@
 //!   leftovers.
 //! * [`Sender`] / [`Receiver`]: a publish-subscribe service paired with an
 //!   event service of the same name. Publishing alone wakes nobody; a send
-//!   publishes one sample and then notifies, a receiver blocks in a
-//!   [`WaitSet`] on the event's listener (never spinning).
-//! * [`Waiter`]: a WaitSet over a process's listeners with a liveness tick;
+//!   publishes one sample and then notifies, a receiver blocks in `poll(2)`
+//!   on the event's listener (never spinning).
+//! * [`Waiter`]: one `poll` over a process's listeners with a liveness tick;
 //!   SIGINT and SIGTERM end a blocked wait with [`IpcError::Stopped`].
 
 pub mod graph;
@@ -29,7 +29,7 @@ use iceoryx2::prelude::*;
 use iceoryx2::sample::Sample;
 use iceoryx2::service::port_factory::event::PortFactory as EventFactory;
 use iceoryx2::service::port_factory::publish_subscribe::PortFactory as PubSubFactory;
-use iceoryx2::waitset::WaitSetRunResult;
+use iceoryx2_bb_posix::signal::SignalHandler;
 
 /// The iceoryx2 service flavour: inter-process, shared memory.
 pub type Svc = ipc::Service;
@@ -500,10 +500,18 @@ impl<T: Element, H: Header> Receiver<T, H> {
     }
 }
 
-/// A WaitSet over listeners; [`Waiter::wait`] blocks until an event, the
-/// liveness tick or a signal.
+/// Blocks a process on its listeners' file descriptors with one `poll(2)`;
+/// [`Waiter::wait`] returns on an event, the liveness tick or a signal.
+///
+/// Not an iceoryx2 WaitSet: a WaitSet's attachments borrow the listeners,
+/// so a loop whose receivers change (a policy lane as simulators join) has to
+/// attach them anew for every wait, and each attachment costs iceoryx2 about
+/// six syscalls, among them reading `/proc/sys/fs/epoll/max_user_watches`:
+/// three attachments per simulator step, most of the data plane's kernel
+/// time. `poll` takes the descriptors as they are, in one syscall. The
+/// listeners' events are level-triggered either way (a pending datagram).
 pub struct Waiter {
-    waitset: WaitSet<Svc>,
+    fds: std::cell::RefCell<Vec<libc::pollfd>>,
 }
 
 /// Why [`Waiter::wait`] returned.
@@ -516,18 +524,19 @@ pub enum Wake {
 }
 
 impl Waiter {
-    /// A new WaitSet (signal handling on).
+    /// A new waiter; installs iceoryx2's SIGINT/SIGTERM handler (which only
+    /// records the signal) if nothing has yet.
     pub fn new() -> Result<Self, IpcError> {
-        let waitset = WaitSetBuilder::new()
-            .signal_handling_mode(SignalHandlingMode::HandleTerminationRequests)
-            .create::<Svc>()
-            .map_err(|e| ice("creating a waitset", e))?;
-        Ok(Waiter { waitset })
+        // The first query registers the handler; a signal then interrupts
+        // `poll` (never restarted, whatever SA_RESTART says) and is seen here.
+        SignalHandler::termination_requested();
+        Ok(Waiter {
+            fds: std::cell::RefCell::new(Vec::new()),
+        })
     }
 
-    /// Blocks with every listener of `listeners` attached for the duration of
-    /// the call (attachments borrow the listeners, so they are made per wait;
-    /// attaching is a few syscalls, small next to a wake-up).
+    /// Blocks until one of `listeners` has an event, `tick` passed or a
+    /// termination signal arrived ([`IpcError::Stopped`]).
     pub fn wait(&self, listeners: &[&Listener<Svc>], tick: Duration) -> Result<Wake, IpcError> {
         Ok(match self.wait_which(listeners, tick)? {
             0 => Wake::Tick,
@@ -545,33 +554,42 @@ impl Waiter {
         listeners: &[&Listener<Svc>],
         tick: Duration,
     ) -> Result<u128, IpcError> {
-        // A sample may already be waiting (its event consumed by try_receive).
-        let guards = listeners
-            .iter()
-            .map(|l| self.waitset.attach_notification(*l))
-            .collect::<Result<Vec<_>, _>>()
-            .map_err(|e| ice("attaching to the waitset", e))?;
-        let mut woke: u128 = 0;
-        let r = self
-            .waitset
-            .wait_and_process_once_with_timeout(
-                |id| {
-                    for (i, g) in guards.iter().enumerate() {
-                        if id.has_event_from(g) {
-                            woke |= if i < 127 { 1 << i } else { u128::MAX << 127 };
-                        }
-                    }
-                    CallbackProgression::Continue
-                },
-                tick,
-            )
-            .map_err(|e| ice("waiting", e))?;
-        drop(guards);
-        match r {
-            WaitSetRunResult::Interrupt | WaitSetRunResult::TerminationRequest => {
-                Err(IpcError::Stopped)
-            }
-            _ => Ok(woke),
+        if SignalHandler::termination_requested() {
+            return Err(IpcError::Stopped);
         }
+        let mut fds = self.fds.borrow_mut();
+        fds.clear();
+        fds.extend(listeners.iter().map(|l| libc::pollfd {
+            // SAFETY: the descriptor is only read for this call, while
+            // `listeners` borrows its listener, which owns and keeps it open.
+            fd: unsafe { l.file_descriptor().native_handle() },
+            events: libc::POLLIN,
+            revents: 0,
+        }));
+        let timeout_ms = tick.as_millis().clamp(1, i32::MAX as u128) as libc::c_int;
+        // SAFETY: `fds` is a live, exclusively borrowed array of
+        // `fds.len()` pollfd records; poll writes only their `revents`.
+        let n = unsafe { libc::poll(fds.as_mut_ptr(), fds.len() as libc::nfds_t, timeout_ms) };
+        if n < 0 {
+            let e = std::io::Error::last_os_error();
+            if e.kind() == std::io::ErrorKind::Interrupted {
+                return if SignalHandler::termination_requested() {
+                    Err(IpcError::Stopped)
+                } else {
+                    Ok(0)
+                };
+            }
+            return Err(IpcError::Iceoryx(format!(
+                "poll on {} listener(s): {e}",
+                fds.len()
+            )));
+        }
+        let mut woke: u128 = 0;
+        for (i, f) in fds.iter().enumerate() {
+            if f.revents != 0 {
+                woke |= if i < 127 { 1 << i } else { u128::MAX << 127 };
+            }
+        }
+        Ok(woke)
     }
 }
