@@ -4,6 +4,11 @@
 //! ask_seconds, episodes_seconds, tell_seconds, eval_seconds`, then per level
 //! `l`: `train_fitness_mean_l, train_fitness_max_l, eval_return_l, sigma_l`,
 //! then `eval_success, eval_nmi_median, success_running20, total_env_steps`.
+//!
+//! A generation's evaluation shares a batch with the next generation's
+//! training episodes; `eval_seconds` and the next row's `episodes_seconds`
+//! split that batch's time by env steps, and `wall_seconds` sums the stages,
+//! so the column adds up to the run's time.
 
 use std::fs::{File, OpenOptions};
 use std::io::{BufRead, BufReader, Write};

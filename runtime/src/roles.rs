@@ -252,8 +252,7 @@ struct Work {
 
 /// The parameter vectors (one per level) of `job` in a batch's payload.
 fn params_in<'a>(header: &ParamsHeader, params: &'a [f32], job: usize) -> [&'a [f32]; MAX_LEVELS] {
-    let set = job / header.episodes_per_set as usize;
-    let mut at = set * header.set_len();
+    let mut at = header.job(job).payload_set * header.set_len();
     let mut out: [&[f32]; MAX_LEVELS] = [&[]; MAX_LEVELS];
     for (l, o) in out.iter_mut().enumerate().take(header.num_levels as usize) {
         let n = header.level_sizes[l] as usize;
@@ -298,21 +297,13 @@ impl Work {
             *job = None;
             return SlotCommand::default();
         };
-        let eps = self.header.episodes_per_set as usize;
-        let (set, episode) = (j / eps, j % eps);
         *job = Some(j);
-        let tag = EpisodeTag {
-            generation: self.header.generation,
-            phase: self.header.phase,
-            set: set as u32,
-            episode: episode as u32,
-            reserved: 0,
-        };
+        let spec = self.header.job(j);
         SlotCommand {
             kind: slot_kind::RESET,
             reserved: 0,
-            seed: self.header.episode_seed(set, episode),
-            tag,
+            seed: spec.seed,
+            tag: spec.tag,
         }
     }
 }
@@ -888,11 +879,11 @@ fn control_loop(
                 ))
                 .into());
             }
-            if sample.payload().len() != h.num_sets as usize * h.set_len() {
+            if sample.payload().len() != h.payload_sets() * h.set_len() {
                 return Err(protocol(format!(
                     "params: {} values for {} sets of {}",
                     sample.payload().len(),
-                    h.num_sets,
+                    h.payload_sets(),
                     h.set_len()
                 ))
                 .into());
@@ -1368,21 +1359,26 @@ impl IpcRunner {
         h
     }
 
-    fn send_batch(&self, batch: &EpisodeBatch, h: &mut ParamsHeader) -> Result<(), IpcError> {
+    fn send_batch(&self, sets: &[&Vec<Vec<f32>>], h: &mut ParamsHeader) -> Result<(), IpcError> {
         let set_len = h.set_len();
-        self.params_tx
-            .send(batch.param_sets.len() * set_len, |out| {
-                let mut at = 0;
-                for level in batch.param_sets.iter().flatten() {
-                    out[at..at + level.len()].copy_from_slice(level);
-                    at += level.len();
-                }
-                h.sent_ns = now_ns();
-                *h
-            })
+        self.params_tx.send(sets.len() * set_len, |out| {
+            let mut at = 0;
+            for level in sets.iter().copied().flatten() {
+                out[at..at + level.len()].copy_from_slice(level);
+                at += level.len();
+            }
+            h.sent_ns = now_ns();
+            *h
+        })
     }
 
-    fn run_batch(&mut self, batch: &EpisodeBatch) -> Result<Vec<EpisodeResult>, IpcError> {
+    /// Runs `batch`, led by the evaluation `lead` of the previous
+    /// generation's means when given; the results of every job, the lead's first.
+    fn run_batch(
+        &mut self,
+        batch: &EpisodeBatch,
+        lead: Option<&EpisodeBatch>,
+    ) -> Result<Vec<EpisodeResult>, IpcError> {
         let phase = match batch.phase {
             BatchPhase::Train => Phase::Train,
             BatchPhase::Eval => Phase::Eval,
@@ -1393,10 +1389,30 @@ impl IpcRunner {
         h.common_seeds = batch.common_seeds as u32;
         h.num_sets = batch.param_sets.len() as u32;
         h.episodes_per_set = batch.episodes_per_set as u32;
+        if let Some(e) = lead {
+            let fits = phase == Phase::Train
+                && e.phase == BatchPhase::Eval
+                && e.param_sets.len() == 1
+                && e.generation + 1 == batch.generation
+                && e.run_seed == batch.run_seed
+                && e.num_jobs() > 0;
+            if !fits {
+                return Err(IpcError::Protocol(format!(
+                    "an evaluation of generation {} cannot lead the training batch of generation {}",
+                    e.generation, batch.generation
+                )));
+            }
+            h.lead_eval_episodes = e.num_jobs() as u32;
+        }
         if phase == Phase::Train && batch.generation.is_multiple_of(self.checkpoint_every) {
             self.prof.write();
         }
-        for set in batch.param_sets {
+        let sets: Vec<&Vec<Vec<f32>>> = lead
+            .iter()
+            .flat_map(|e| e.param_sets.iter())
+            .chain(batch.param_sets.iter())
+            .collect();
+        for set in &sets {
             let lens: Vec<usize> = set.iter().map(|p| p.len()).collect();
             if lens != self.sizes {
                 return Err(IpcError::Protocol(format!(
@@ -1405,7 +1421,7 @@ impl IpcRunner {
                 )));
             }
         }
-        self.send_batch(batch, &mut h)?;
+        self.send_batch(&sets, &mut h)?;
         let first_sent_ns = h.sent_ns;
         let mut sent_at = Instant::now();
         let mut acked_by: Option<u64> = None;
@@ -1428,7 +1444,7 @@ impl IpcRunner {
                             "fgrl trainer: the policy process was restarted; sending generation {} again",
                             h.generation
                         );
-                        self.send_batch(batch, &mut h)?;
+                        self.send_batch(&sets, &mut h)?;
                         sent_at = Instant::now();
                         acked_by = None;
                     }
@@ -1453,16 +1469,16 @@ impl IpcRunner {
                     )));
                 }
                 let levels = self.sizes.len();
-                let eps = h.episodes_per_set as usize;
                 return sample
                     .payload()
                     .iter()
                     .enumerate()
                     .map(|(j, r)| {
-                        if r.tag.set as usize != j / eps || r.tag.episode as usize != j % eps {
+                        let want = h.job(j).tag;
+                        if r.tag != want {
                             return Err(IpcError::Protocol(format!(
-                                "returns: job {j} holds set {} episode {}",
-                                r.tag.set, r.tag.episode
+                                "returns: job {j} holds {:?}, expected {want:?}",
+                                r.tag
                             )));
                         }
                         Ok(EpisodeResult {
@@ -1487,7 +1503,7 @@ impl IpcRunner {
                         h.generation
                     );
                 }
-                self.send_batch(batch, &mut h)?;
+                self.send_batch(&sets, &mut h)?;
                 sent_at = Instant::now();
             }
             if self
@@ -1527,15 +1543,30 @@ impl IpcRunner {
 
 impl EpisodeRunner for IpcRunner {
     fn run(&mut self, batch: &EpisodeBatch) -> Result<Vec<EpisodeResult>, TrainError> {
-        self.run_batch(batch).map_err(|e| match e {
-            IpcError::Stopped => TrainError::Interrupted,
-            e => TrainError::Runner(e.to_string()),
-        })
+        self.run_batch(batch, None).map_err(runner_error)
+    }
+    /// One batch on the wire: the training batch led by the evaluation
+    /// ([`ParamsHeader::lead_eval_episodes`]).
+    fn run_with_eval(
+        &mut self,
+        eval: &EpisodeBatch,
+        train: &EpisodeBatch,
+    ) -> Result<(Vec<EpisodeResult>, Vec<EpisodeResult>), TrainError> {
+        let mut all = self.run_batch(train, Some(eval)).map_err(runner_error)?;
+        let train_results = all.split_off(eval.num_jobs());
+        Ok((all, train_results))
     }
     fn finish(&mut self) {
         if let Err(e) = self.shutdown() {
             eprintln!("fgrl trainer: could not tell the other processes to stop: {e}");
         }
+    }
+}
+
+fn runner_error(e: IpcError) -> TrainError {
+    match e {
+        IpcError::Stopped => TrainError::Interrupted,
+        e => TrainError::Runner(e.to_string()),
     }
 }
 

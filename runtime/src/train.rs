@@ -1,5 +1,8 @@
 //! The in-process training loop: ask → episodes (parallel over cores) → tell
 //! → evaluation of the means, one generation at a time, with a run folder.
+//! A generation's evaluation runs in one batch with the next generation's
+//! training episodes (the figures stay those of the one-at-a-time order:
+//! every episode's seed is a function of its generation and job).
 //!
 //! A run folder holds `config.toml` (the resolved config), `metrics.csv` (one
 //! row per generation), `checkpoint.msgpack` (the whole optimiser and RNG
@@ -105,15 +108,19 @@ pub struct EvalSummary {
 }
 
 /// Per-stage wall time of a generation, in seconds.
+///
+/// A generation's evaluation and the next generation's training episodes run
+/// as one batch ([`Experiment::step_generation`]); that batch's time is split
+/// between the two by env steps.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Serialize, Deserialize)]
 pub struct StageTimes {
     /// CMA-ES sampling.
     pub ask: f64,
-    /// Training episodes.
+    /// Training episodes (their share of a shared batch).
     pub episodes: f64,
     /// CMA-ES update.
     pub tell: f64,
-    /// Evaluation of the means.
+    /// Evaluation of the means (its share of a shared batch).
     pub eval: f64,
 }
 
@@ -129,6 +136,18 @@ pub struct Experiment {
     metrics: MetricsCsv,
     pool: rayon::ThreadPool,
     runner: Option<Box<dyn EpisodeRunner>>,
+    /// The next generation's training episodes, already run together with
+    /// this generation's evaluation.
+    prefetched: Option<Prefetched>,
+}
+
+/// Training episodes of a generation that ran ahead, in one batch with the
+/// previous generation's evaluation.
+struct Prefetched {
+    generation: Generation,
+    results: Vec<EpisodeResult>,
+    ask_seconds: f64,
+    episodes_seconds: f64,
 }
 
 /// What a batch of episodes is for.
@@ -158,11 +177,58 @@ pub struct EpisodeBatch<'a> {
     pub common_seeds: bool,
 }
 
+impl EpisodeBatch<'_> {
+    /// Episode jobs in the batch.
+    pub fn num_jobs(&self) -> usize {
+        self.param_sets.len() * self.episodes_per_set
+    }
+
+    /// The parameter set and the episode seed of job `j`.
+    pub fn job(&self, j: usize) -> (usize, u64) {
+        let (set, episode) = (
+            j / self.episodes_per_set,
+            (j % self.episodes_per_set) as u64,
+        );
+        let seed = match self.phase {
+            BatchPhase::Train => {
+                let who = if self.common_seeds { 0 } else { set as u64 };
+                train_episode_seed(self.run_seed, self.generation, who, episode)
+            }
+            BatchPhase::Eval => eval_episode_seed(self.run_seed, self.generation, episode),
+        };
+        (set, seed)
+    }
+}
+
+/// The training batch of a generation's candidates.
+fn train_batch<'a>(config: &RunConfig, generation: &'a Generation) -> EpisodeBatch<'a> {
+    EpisodeBatch {
+        generation: generation.index,
+        phase: BatchPhase::Train,
+        param_sets: &generation.candidates,
+        episodes_per_set: config.run.episodes_per_candidate,
+        run_seed: config.run.seed,
+        common_seeds: config.run.common_seeds,
+    }
+}
+
 /// Runs episode batches somewhere else (the multi-process runtime); the
 /// in-process default is the rayon pool of the [`Experiment`].
 pub trait EpisodeRunner {
     /// Runs every job of the batch; results in job order.
     fn run(&mut self, batch: &EpisodeBatch) -> Result<Vec<EpisodeResult>, TrainError>;
+    /// Runs `eval` (a generation's evaluation) and `train` (the next
+    /// generation's training episodes) as one batch, evaluation jobs first,
+    /// so the slots that the few evaluation episodes leave idle run training
+    /// episodes instead of waiting for the longest of them. Results of each
+    /// in job order. The default runs one after the other.
+    fn run_with_eval(
+        &mut self,
+        eval: &EpisodeBatch,
+        train: &EpisodeBatch,
+    ) -> Result<(Vec<EpisodeResult>, Vec<EpisodeResult>), TrainError> {
+        Ok((self.run(eval)?, self.run(train)?))
+    }
     /// The run is over (finished, interrupted or failed): release the workers.
     fn finish(&mut self) {}
 }
@@ -223,6 +289,7 @@ impl Experiment {
             metrics,
             pool,
             runner: None,
+            prefetched: None,
         };
         exp.save_checkpoint()?;
         exp.write_status("running")?;
@@ -263,6 +330,7 @@ impl Experiment {
             metrics,
             pool,
             runner: None,
+            prefetched: None,
         };
         exp.write_status("running")?;
         Ok(exp)
@@ -328,6 +396,15 @@ impl Experiment {
     }
 
     /// Runs one generation: ask, episodes, tell, evaluation, metrics, checkpoint.
+    ///
+    /// When another generation follows, its candidates are asked for right
+    /// after the update and their training episodes run in one batch with
+    /// this generation's evaluation ([`EpisodeRunner::run_with_eval`]); the
+    /// next call starts from those results. Every episode's seed is a
+    /// function of its generation and job, so the figures are those of the
+    /// one-phase-at-a-time order. The checkpoint written here holds the next
+    /// generation's candidates as pending (CMA-ES hands out the same ones
+    /// until told), so a resumed run asks for the same candidates again.
     pub fn step_generation(&mut self) -> Result<GenerationRecord, TrainError> {
         if self.runner.is_none() && self.proto.is_external() {
             return Err(SetupError::Config(format!(
@@ -336,23 +413,19 @@ impl Experiment {
             ))
             .into());
         }
-        let t0 = Instant::now();
-        let generation = self.trainer.ask();
-        let t_ask = t0.elapsed().as_secs_f64();
-
-        let t1 = Instant::now();
-        let results = match self.runner.as_mut() {
-            Some(r) => r.run(&EpisodeBatch {
-                generation: generation.index,
-                phase: BatchPhase::Train,
-                param_sets: &generation.candidates,
-                episodes_per_set: self.config.run.episodes_per_candidate,
-                run_seed: self.config.run.seed,
-                common_seeds: self.config.run.common_seeds,
-            })?,
-            None => self.run_candidates(&generation),
+        let call = Instant::now();
+        let ran_ahead = self.prefetched.is_some();
+        let (generation, results, t_ask, t_episodes) = match self.prefetched.take() {
+            Some(p) => (p.generation, p.results, p.ask_seconds, p.episodes_seconds),
+            None => {
+                let t0 = Instant::now();
+                let generation = self.trainer.ask();
+                let t_ask = t0.elapsed().as_secs_f64();
+                let t1 = Instant::now();
+                let results = self.run_one(&train_batch(&self.config, &generation))?;
+                (generation, results, t_ask, t1.elapsed().as_secs_f64())
+            }
         };
-        let t_episodes = t1.elapsed().as_secs_f64();
         let epc = self.config.run.episodes_per_candidate;
         let levels = self.policy.num_levels();
         let lambda = self.trainer.population();
@@ -378,11 +451,13 @@ impl Experiment {
         self.trainer.tell(&generation, &returns)?;
         let t_tell = t2.elapsed().as_secs_f64();
 
-        let t3 = Instant::now();
+        // The evaluation of the means, with the next generation's training
+        // episodes when one follows.
         let means = self.trainer.means();
-        let eval = if let (true, Some(runner)) =
-            (self.config.run.eval_episodes > 0, self.runner.as_mut())
-        {
+        let mut t_eval = 0.0;
+        // Time of this call spent on the next generation (its ask and the shared batch).
+        let mut overlapped = None;
+        let eval = if self.config.run.eval_episodes > 0 {
             let sets = [means.clone()];
             let batch = EpisodeBatch {
                 generation: generation.index,
@@ -392,23 +467,34 @@ impl Experiment {
                 run_seed: self.config.run.seed,
                 common_seeds: self.config.run.common_seeds,
             };
-            Some(summarize(&runner.run(&batch)?))
-        } else if self.config.run.eval_episodes > 0 {
-            let seeds: Vec<u64> = (0..self.config.run.eval_episodes as u64)
-                .map(|i| eval_episode_seed(self.config.run.seed, generation.index, i))
-                .collect();
-            Some(evaluate(
-                &self.pool,
-                &self.proto,
-                &self.policy,
-                &self.config,
-                &means,
-                &seeds,
-            ))
+            let results = if self.trainer.generation() < self.config.run.generations {
+                let t = Instant::now();
+                let next = self.trainer.ask();
+                let ask_seconds = t.elapsed().as_secs_f64();
+                let t = Instant::now();
+                let (eval, ahead) = self.run_two(&batch, &train_batch(&self.config, &next))?;
+                let both = t.elapsed().as_secs_f64();
+                // The shared batch's time is split by env steps.
+                let (se, sa) = (steps_of(&eval), steps_of(&ahead));
+                t_eval = both * se as f64 / (se + sa).max(1) as f64;
+                overlapped = Some(ask_seconds + both);
+                self.prefetched = Some(Prefetched {
+                    generation: next,
+                    results: ahead,
+                    ask_seconds,
+                    episodes_seconds: both - t_eval,
+                });
+                eval
+            } else {
+                let t = Instant::now();
+                let r = self.run_one(&batch)?;
+                t_eval = t.elapsed().as_secs_f64();
+                r
+            };
+            Some(summarize(&results))
         } else {
             None
         };
-        let t_eval = t3.elapsed().as_secs_f64();
 
         let times = StageTimes {
             ask: t_ask,
@@ -416,7 +502,15 @@ impl Experiment {
             tell: t_tell,
             eval: t_eval,
         };
-        let wall = t0.elapsed().as_secs_f64();
+        // This call's time, less what ran for the next generation, plus what
+        // ran for this one in the previous call.
+        let mut wall = call.elapsed().as_secs_f64();
+        if let Some(o) = overlapped {
+            wall += t_eval - o;
+        }
+        if ran_ahead {
+            wall += t_ask + t_episodes;
+        }
         let eval_steps = eval.as_ref().map_or(0, |e| e.steps);
         self.progress.env_steps += train_steps + eval_steps;
         self.progress.wall_seconds += wall;
@@ -474,29 +568,65 @@ impl Experiment {
         Ok(rec)
     }
 
-    fn run_candidates(&self, generation: &Generation) -> Vec<EpisodeResult> {
-        let epc = self.config.run.episodes_per_candidate;
-        let jobs = generation.candidates.len() * epc;
-        let (proto, policy, cfg) = (&self.proto, &self.policy, &self.config);
-        self.pool.install(|| {
-            (0..jobs)
-                .into_par_iter()
+    /// Runs one batch: through the runner, or on the pool.
+    fn run_one(&mut self, batch: &EpisodeBatch) -> Result<Vec<EpisodeResult>, TrainError> {
+        match self.runner.as_mut() {
+            Some(r) => r.run(batch),
+            None => Ok(self.run_in_pool(&[batch]).remove(0)),
+        }
+    }
+
+    /// Runs an evaluation and the next training batch as one.
+    fn run_two(
+        &mut self,
+        eval: &EpisodeBatch,
+        train: &EpisodeBatch,
+    ) -> Result<(Vec<EpisodeResult>, Vec<EpisodeResult>), TrainError> {
+        match self.runner.as_mut() {
+            Some(r) => r.run_with_eval(eval, train),
+            None => {
+                let mut both = self.run_in_pool(&[eval, train]);
+                let train = both.pop().expect("two batches");
+                Ok((both.pop().expect("two batches"), train))
+            }
+        }
+    }
+
+    /// The jobs of `batches`, in order, as one parallel loop on the pool;
+    /// the results of each batch in job order.
+    fn run_in_pool(&self, batches: &[&EpisodeBatch]) -> Vec<Vec<EpisodeResult>> {
+        let jobs: Vec<(usize, usize, u64)> = batches
+            .iter()
+            .enumerate()
+            .flat_map(|(b, batch)| {
+                (0..batch.num_jobs()).map(move |j| {
+                    let (set, seed) = batch.job(j);
+                    (b, set, seed)
+                })
+            })
+            .collect();
+        let (proto, policy, reward) = (&self.proto, &self.policy, &self.config.reward);
+        let mut flat: Vec<EpisodeResult> = self.pool.install(|| {
+            jobs.par_iter()
                 .map_init(
                     || Slot::new(proto, policy),
-                    |slot, j| {
-                        let (k, e) = (j / epc, j % epc);
-                        let who = if cfg.run.common_seeds { 0 } else { k as u64 };
-                        let seed =
-                            train_episode_seed(cfg.run.seed, generation.index, who, e as u64);
-                        let params: Vec<&[f32]> = generation.candidates[k]
+                    |slot, &(b, set, seed)| {
+                        let params: Vec<&[f32]> = batches[b].param_sets[set]
                             .iter()
                             .map(|p| p.as_slice())
                             .collect();
-                        slot.run_episode(policy, &params, &cfg.reward, seed)
+                        slot.run_episode(policy, &params, reward, seed)
                     },
                 )
                 .collect()
-        })
+        });
+        let mut out: Vec<Vec<EpisodeResult>> = batches
+            .iter()
+            .rev()
+            .map(|batch| flat.split_off(flat.len() - batch.num_jobs()))
+            .collect();
+        out.reverse();
+        out
     }
 
     /// Writes the checkpoint of the current state.
@@ -580,6 +710,10 @@ pub fn summarize(results: &[EpisodeResult]) -> EvalSummary {
         steps: results.iter().map(|r| r.steps).sum(),
         episodes: results.len(),
     }
+}
+
+fn steps_of(results: &[EpisodeResult]) -> u64 {
+    results.iter().map(|r| r.steps).sum()
 }
 
 fn mean(x: &[f64]) -> f64 {

@@ -301,7 +301,11 @@ fn a_simulator_of_another_protocol_version_is_refused_in_words() {
     let (st, err) = bad.wait();
     assert_eq!(st.code(), Some(2), "{err}");
     assert!(
-        err.contains("version 1") && err.contains("version 2"),
+        err.contains("version 1")
+            && err.contains(&format!(
+                "version {}",
+                fgrl_runtime::ipc::protocol::PROTOCOL_VERSION
+            )),
         "the message names both versions: {err}"
     );
     // The run still waits for a simulator; Ctrl-C stops it cleanly.

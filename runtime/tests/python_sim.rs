@@ -441,10 +441,14 @@ fn wrong_simulators_are_refused_in_words_and_batches_serve_a_run() {
     );
     let (ok, err, _) = run.finish(Duration::from_secs(120));
     assert!(ok, "probe run failed:\n{err}");
+    let version = format!(
+        "probe: refused as expected (ProtocolVersionMismatch): simulator \"probe-version\" speaks fgrl protocol version {}",
+        fgrl_runtime::ipc::protocol::PROTOCOL_VERSION + 1
+    );
     for want in [
         "probe: refused as expected (Refused): simulator \"probe-sizes\" declares 7 nodes × 19 observation values",
         "probe: refused as expected (Refused): simulator \"probe-morphology\" follows morphology \"cheetah_7_full\"",
-        "probe: refused as expected (ProtocolVersionMismatch): simulator \"probe-version\" speaks fgrl protocol version 3",
+        &version,
         "through batches()",
     ] {
         assert!(err.contains(want), "no {want:?} in:\n{err}");

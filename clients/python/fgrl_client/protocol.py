@@ -21,7 +21,7 @@ import ctypes
 from typing import List, Sequence, Tuple, Type
 
 #: Version of the protocol (``PROTOCOL_VERSION`` in protocol.rs).
-PROTOCOL_VERSION = 2
+PROTOCOL_VERSION = 3
 #: Most hierarchy levels a message can describe.
 MAX_LEVELS = 8
 #: Most environment slots one simulator process can host.
@@ -121,6 +121,8 @@ class ParamsHeader(ctypes.Structure):
         ("num_levels", u32),
         ("level_sizes", u32 * MAX_LEVELS),
         ("trainer_session", u64),
+        ("lead_eval_episodes", u32),
+        ("reserved", u32),
     ]
     type_name = _named("fgrl.ParamsHeader")
 
@@ -289,7 +291,7 @@ class JoinReply(ctypes.Structure):
 FINGERPRINT_LAYOUT: Sequence[Tuple[Type[ctypes.Structure], Tuple[str, ...]]] = (
     (ParamsHeader, ("version", "phase", "fingerprint", "generation", "run_seed", "sent_ns",
                     "num_sets", "episodes_per_set", "common_seeds", "num_levels",
-                    "level_sizes", "trainer_session")),
+                    "level_sizes", "trainer_session", "lead_eval_episodes", "reserved")),
     (EpisodeTag, ("generation", "phase", "set", "episode", "reserved")),
     (SlotCommand, ("kind", "reserved", "seed", "tag")),
     (SlotReport, ("kind", "flags", "reward", "success", "nmi", "reserved", "tag")),

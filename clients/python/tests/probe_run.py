@@ -15,6 +15,7 @@ import sys
 import numpy as np
 
 from fgrl_client import (
+    PROTOCOL_VERSION,
     AgentSpec,
     ProtocolVersionMismatch,
     Refused,
@@ -61,9 +62,9 @@ def main():
     )
     expect_refusal(
         ProtocolVersionMismatch,
-        ["version 3", "version 2"],
+        [f"version {PROTOCOL_VERSION + 1}", f"version {PROTOCOL_VERSION}"],
         agent=AgentSpec(morphology="walker_7_main", name="probe-version"),
-        protocol_version=3,
+        protocol_version=PROTOCOL_VERSION + 1,
     )
 
     slots = 3

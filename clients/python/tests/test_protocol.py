@@ -8,14 +8,14 @@ from fgrl_client import protocol as p
 
 #: LAYOUT_FINGERPRINT of protocol.rs for PROTOCOL_VERSION 2 (the Rust test
 #: runtime/tests/python_sim.rs also hands the live value in FGRL_EXPECT_FINGERPRINT).
-RUST_LAYOUT_FINGERPRINT = 0x240F8D6949234C5F
-RUST_PROTOCOL_VERSION = 2
+RUST_LAYOUT_FINGERPRINT = 0xC45728DDA964EC06
+RUST_PROTOCOL_VERSION = 3
 
 
 class Sizes(unittest.TestCase):
     def test_sizes_and_alignments_are_the_rust_ones(self):
         want = {
-            p.ParamsHeader: 96,
+            p.ParamsHeader: 104,
             p.EpisodeTag: 24,
             p.SlotCommand: 40,
             p.SlotReport: 48,
@@ -78,7 +78,7 @@ class Fingerprint(unittest.TestCase):
         layout = list(p.FINGERPRINT_LAYOUT)
         layout[-1] = (Moved, layout[-1][1])
         self.assertNotEqual(p.layout_fingerprint(layout=layout), p.LAYOUT_FINGERPRINT)
-        self.assertNotEqual(p.layout_fingerprint(version=3), p.LAYOUT_FINGERPRINT)
+        self.assertNotEqual(p.layout_fingerprint(version=p.PROTOCOL_VERSION + 1), p.LAYOUT_FINGERPRINT)
 
     def test_fnv1a(self):
         self.assertEqual(p.fnv1a([]), 0xCBF29CE484222325)

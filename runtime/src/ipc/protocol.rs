@@ -37,7 +37,7 @@ use iceoryx2::prelude::ZeroCopySend;
 use crate::rollout::{eval_episode_seed, train_episode_seed};
 
 /// Version of the protocol; bump on any change of meaning or layout.
-pub const PROTOCOL_VERSION: u32 = 2;
+pub const PROTOCOL_VERSION: u32 = 3;
 /// Most hierarchy levels a message can describe.
 pub const MAX_LEVELS: usize = 8;
 /// Most environment slots one simulator process can host.
@@ -73,6 +73,12 @@ impl Phase {
 /// levels' vectors back to back (`level_sizes[0]` values for level 0, …).
 /// Job `j` of the batch runs set `j / episodes_per_set`, episode
 /// `j % episodes_per_set`, with seed [`ParamsHeader::episode_seed`].
+///
+/// A training batch may lead with the evaluation of the previous
+/// generation's means (`lead_eval_episodes` > 0): the payload then starts
+/// with one more set, those means, and jobs `0..lead_eval_episodes` are its
+/// evaluation episodes (tagged generation − 1, [`Phase::Eval`], set 0); the
+/// training jobs follow. [`ParamsHeader::job`] maps a job to all of it.
 #[derive(Clone, Copy, Debug, ZeroCopySend)]
 #[repr(C)]
 #[type_name("fgrl.ParamsHeader")]
@@ -102,6 +108,11 @@ pub struct ParamsHeader {
     /// Random id of the trainer process that sent the batch (a restarted
     /// trainer has a new one; the policy then drops the old batch).
     pub trainer_session: u64,
+    /// Evaluation episodes of the previous generation's means that lead a
+    /// training batch (0: none).
+    pub lead_eval_episodes: u32,
+    /// Padding (zero).
+    pub reserved: u32,
 }
 
 impl Default for ParamsHeader {
@@ -119,6 +130,8 @@ impl Default for ParamsHeader {
             num_levels: 0,
             level_sizes: [0; MAX_LEVELS],
             trainer_session: 0,
+            lead_eval_episodes: 0,
+            reserved: 0,
         }
     }
 }
@@ -137,9 +150,44 @@ impl ParamsHeader {
             && self.generation == other.generation
             && self.phase == other.phase
     }
-    /// Episode jobs in the batch.
+    /// Episode jobs in the batch (leading evaluation episodes included).
     pub fn num_jobs(&self) -> usize {
-        self.num_sets as usize * self.episodes_per_set as usize
+        self.lead_eval_episodes as usize + self.num_sets as usize * self.episodes_per_set as usize
+    }
+    /// Parameter sets in the payload (the leading evaluation's means included).
+    pub fn payload_sets(&self) -> usize {
+        self.num_sets as usize + usize::from(self.lead_eval_episodes > 0)
+    }
+    /// What job `j` runs: its tag, its seed and its set's index in the payload.
+    pub fn job(&self, j: usize) -> Job {
+        let lead = self.lead_eval_episodes as usize;
+        if j < lead {
+            let generation = self.generation.saturating_sub(1);
+            return Job {
+                tag: EpisodeTag {
+                    generation,
+                    phase: Phase::Eval as u32,
+                    set: 0,
+                    episode: j as u32,
+                    reserved: 0,
+                },
+                seed: eval_episode_seed(self.run_seed, generation, j as u64),
+                payload_set: 0,
+            };
+        }
+        let eps = self.episodes_per_set.max(1) as usize;
+        let (set, episode) = ((j - lead) / eps, (j - lead) % eps);
+        Job {
+            tag: EpisodeTag {
+                generation: self.generation,
+                phase: self.phase,
+                set: set as u32,
+                episode: episode as u32,
+                reserved: 0,
+            },
+            seed: self.episode_seed(set, episode),
+            payload_set: set + usize::from(lead > 0),
+        }
     }
     /// The seed of episode `episode` of set `set` (the in-process trainer's rule).
     pub fn episode_seed(&self, set: usize, episode: usize) -> u64 {
@@ -154,6 +202,17 @@ impl ParamsHeader {
             train_episode_seed(self.run_seed, self.generation, who, episode as u64)
         }
     }
+}
+
+/// One job of a batch ([`ParamsHeader::job`]).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct Job {
+    /// The tag its slot carries.
+    pub tag: EpisodeTag,
+    /// Its episode seed.
+    pub seed: u64,
+    /// Index of its parameter set in the payload.
+    pub payload_set: usize,
 }
 
 /// Flags of an episode or a step ([`SlotReport::flags`], [`EpisodeReturn::flags`]).
@@ -623,7 +682,8 @@ macro_rules! layout {
 /// alignment and field offsets of every payload type.
 pub const LAYOUT_FINGERPRINT: u64 = {
     let p = layout!(ParamsHeader; version, phase, fingerprint, generation, run_seed, sent_ns,
-        num_sets, episodes_per_set, common_seeds, num_levels, level_sizes, trainer_session);
+        num_sets, episodes_per_set, common_seeds, num_levels, level_sizes, trainer_session,
+        lead_eval_episodes, reserved);
     let t = layout!(EpisodeTag; generation, phase, set, episode, reserved);
     let c = layout!(SlotCommand; kind, reserved, seed, tag);
     let r = layout!(SlotReport; kind, flags, reward, success, nmi, reserved, tag);
@@ -685,7 +745,7 @@ mod tests {
         assert_eq!(core::mem::size_of::<JoinRequest>(), 64 + 2 * NAME_LEN);
         assert_eq!(core::mem::size_of::<JoinReply>(), 48);
         assert_eq!(core::mem::size_of::<ReturnsHeader>(), 64);
-        assert_eq!(core::mem::size_of::<ParamsHeader>(), 96);
+        assert_eq!(core::mem::size_of::<ParamsHeader>(), 104);
         let mut n = [0u8; NAME_LEN];
         put_name(&mut n, "walker_7_main");
         assert_eq!(get_name(&n), "walker_7_main");
@@ -712,5 +772,55 @@ mod tests {
         h.phase = Phase::Eval as u32;
         assert_eq!(h.episode_seed(0, 5), eval_episode_seed(9, 3, 5));
         assert_eq!(h.num_jobs(), 8);
+    }
+
+    #[test]
+    fn a_leading_evaluation_takes_the_first_jobs_and_the_first_set() {
+        let h = ParamsHeader {
+            phase: Phase::Train as u32,
+            generation: 3,
+            run_seed: 9,
+            num_sets: 4,
+            episodes_per_set: 2,
+            lead_eval_episodes: 3,
+            ..ParamsHeader::default()
+        };
+        assert_eq!((h.num_jobs(), h.payload_sets()), (11, 5));
+        let eval = h.job(2);
+        assert_eq!(
+            (
+                eval.tag.generation,
+                eval.tag.phase,
+                eval.tag.set,
+                eval.tag.episode
+            ),
+            (2, Phase::Eval as u32, 0, 2)
+        );
+        assert_eq!(
+            (eval.seed, eval.payload_set),
+            (eval_episode_seed(9, 2, 2), 0)
+        );
+        // Training job 5 (set 2, episode 1) is job 3 + 5 and reads payload set 3.
+        let train = h.job(8);
+        assert_eq!(
+            (
+                train.tag.generation,
+                train.tag.phase,
+                train.tag.set,
+                train.tag.episode
+            ),
+            (3, Phase::Train as u32, 2, 1)
+        );
+        assert_eq!(
+            (train.seed, train.payload_set),
+            (train_episode_seed(9, 3, 2, 1), 3)
+        );
+        let plain = ParamsHeader {
+            lead_eval_episodes: 0,
+            ..h
+        };
+        assert_eq!((plain.num_jobs(), plain.payload_sets()), (8, 4));
+        assert_eq!(plain.job(5).tag.set, 2);
+        assert_eq!(plain.job(5).payload_set, 2);
     }
 }
