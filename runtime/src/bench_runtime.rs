@@ -11,8 +11,10 @@
 //!   included), and its ratio to the raw ping-pong p50.
 //! * `runtime.launch_over_train`: training throughput (env steps per second
 //!   of the generations after the first) of `fgrl launch` over in-process
-//!   `fgrl train` on the same config, the same cores and the same seeds,
-//!   best of [`REPEATS`] alternating runs each.
+//!   `fgrl train` on the same config, the same cores and the same seeds:
+//!   the median, over [`REPEATS`] back-to-back pairs, of each pair's ratio
+//!   (a shared machine's speed drifts between minutes, less within a pair);
+//!   `.best` is best launch over best train, `.min` / `.max` the pairs' range.
 //! * `runtime.{train,launch}_cpu_us_per_env_step` and `_core_utilisation`:
 //!   CPU time of all the processes per env step, and CPU seconds over wall
 //!   seconds × cores, for the same runs: where the throughput gap goes.
@@ -46,8 +48,8 @@ pub const PAYLOAD: usize = 1024;
 pub const ROUNDS: usize = 5000;
 /// Round trips before timing.
 pub const WARMUP: usize = 200;
-/// Alternating train / launch runs for the throughput ratio.
-pub const REPEATS: usize = 2;
+/// Back-to-back train / launch pairs for the throughput ratio.
+pub const REPEATS: usize = 5;
 /// Header value that tells the peer to stop.
 const STOP: u64 = u64::MAX;
 
@@ -84,8 +86,7 @@ pub fn runtime_suite(opts: &ClusteringBench, log: &mut BenchLog) -> anyhow::Resu
 
     let tmp = tempfile::tempdir()?;
     let sets = short_run(opts.generations);
-    let mut train_best: f64 = 0.0;
-    let mut launch_best: f64 = 0.0;
+    let (mut train_sps, mut launch_sps) = (Vec::new(), Vec::new());
     let (mut train_cpu, mut launch_cpu) = (CpuUse::default(), CpuUse::default());
     for r in 0..REPEATS {
         let t = tmp.path().join(format!("train{r}"));
@@ -93,14 +94,22 @@ pub fn runtime_suite(opts: &ClusteringBench, log: &mut BenchLog) -> anyhow::Resu
             || run_fgrl("train", opts.config, &sets, &t),
             &t,
         )?);
-        train_best = train_best.max(throughput(&t)?);
+        train_sps.push(throughput(&t)?);
         let l = tmp.path().join(format!("launch{r}"));
         launch_cpu.add(&measure_cpu(
             || run_fgrl("launch", opts.config, &sets, &l),
             &l,
         )?);
-        launch_best = launch_best.max(throughput(&l)?);
+        launch_sps.push(throughput(&l)?);
     }
+    let best = |v: &[f64]| v.iter().copied().fold(0.0, f64::max);
+    let (train_best, launch_best) = (best(&train_sps), best(&launch_sps));
+    let mut ratios: Vec<f64> = launch_sps
+        .iter()
+        .zip(&train_sps)
+        .map(|(l, t)| l / t)
+        .collect();
+    let ratio_median = crate::train::median(&mut ratios); // sorts them
     let profiles = profile::load_dir(&tmp.path().join("launch0"))?;
     let rt = profile::summarize(&profile::merged(&profiles, Hop::RoundTrip, Some("sim")));
     log.record("runtime.sim_policy_sim_us.p50", rt.p50, "us");
@@ -129,8 +138,23 @@ pub fn runtime_suite(opts: &ClusteringBench, log: &mut BenchLog) -> anyhow::Resu
     );
     log.record(
         "runtime.launch_over_train",
+        ratio_median,
+        &format!("x (median of {REPEATS} pairs' ratios; target >= 0.9)"),
+    );
+    log.record(
+        "runtime.launch_over_train.min",
+        ratios[0],
+        "x (lowest pair)",
+    );
+    log.record(
+        "runtime.launch_over_train.max",
+        ratios[ratios.len() - 1],
+        "x (highest pair)",
+    );
+    log.record(
+        "runtime.launch_over_train.best",
         launch_best / train_best,
-        "x (target >= 0.9)",
+        "x (best launch over best train)",
     );
     // Where the gap goes: CPU time per env step (all processes, start-up
     // included) and the share of the cores kept busy.
