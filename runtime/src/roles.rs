@@ -542,6 +542,8 @@ struct PolicyCtx<'a> {
     /// The process's session: names its internal wake-up channels.
     session: u64,
     shared: &'a Mutex<Shared>,
+    /// Signalled when a lane has opened a new link's ports (or failed to).
+    opened: &'a std::sync::Condvar,
     prof: &'a Mutex<Profiler>,
 }
 
@@ -620,6 +622,7 @@ fn policy_process(
         shutdown: false,
         fatal: None,
     });
+    let opened = std::sync::Condvar::new();
     let ctx = PolicyCtx {
         run_id,
         config,
@@ -631,6 +634,7 @@ fn policy_process(
         lanes: graph.policy_threads.max(1),
         session: random_id(),
         shared: &shared,
+        opened: &opened,
         prof,
     };
     let stop = AtomicBool::new(false);
@@ -649,13 +653,17 @@ fn policy_process(
                 let (ctx, stop) = (&ctx, &stop);
                 s.spawn(move || {
                     let r = lane_loop(ctx, k, stop);
+                    let mut sh = ctx.lock();
                     if let Err(e) = r {
-                        let mut sh = ctx.lock();
                         if sh.fatal.is_none() && !matches!(e, RoleError::Ipc(IpcError::Stopped)) {
                             sh.fatal = Some(e);
                         }
                     }
+                    // Under the lock: a control thread waiting for this lane
+                    // to open a link sees the stop or gets the notification.
                     stop.store(true, Ordering::SeqCst);
+                    drop(sh);
+                    ctx.opened.notify_all();
                 })
             })
             .collect();
@@ -819,19 +827,19 @@ fn control_loop(
                     for k in woke {
                         wake_lane(k)?;
                     }
-                    let asked = Instant::now();
-                    while asked.elapsed() < Duration::from_secs(5) && !stop.load(Ordering::SeqCst) {
-                        let open = ctx
-                            .lock()
-                            .links
-                            .iter()
-                            .find(|l| l.nonce == req.nonce)
-                            .is_none_or(|l| l.opened || l.lost.is_some());
-                        if open {
-                            break;
-                        }
-                        std::thread::sleep(Duration::from_micros(100));
-                    }
+                    let waiting = |sh: &mut Shared| {
+                        !stop.load(Ordering::SeqCst)
+                            && sh
+                                .links
+                                .iter()
+                                .find(|l| l.nonce == req.nonce)
+                                .is_some_and(|l| !l.opened && l.lost.is_none())
+                    };
+                    drop(
+                        ctx.opened
+                            .wait_timeout_while(ctx.lock(), Duration::from_secs(5), waiting)
+                            .unwrap_or_else(|e| e.into_inner()),
+                    );
                     reply_tx.send(0, |_| reply)?;
                     eprintln!(
                         "fgrl policy: simulator {name:?} (pid {}, {slots} slots) joined as seat {seat}",
@@ -1084,6 +1092,7 @@ fn lane_loop(ctx: &PolicyCtx<'_>, lane: usize, stop: &AtomicBool) -> Result<(), 
                 Ok(l) => links.push(l),
                 Err(e) => m.lost = Some(format!("its session's ports could not be opened: {e}")),
             }
+            ctx.opened.notify_all();
         }
         let cmds = sh.commands_for_idle(lane, act_len);
         drop(sh);
