@@ -139,6 +139,9 @@ pub struct Experiment {
     /// The next generation's training episodes, already run together with
     /// this generation's evaluation.
     prefetched: Option<Prefetched>,
+    /// Generations whose metrics row is written (the trainer may be one
+    /// further: told, its evaluation unfinished, when a batch is interrupted).
+    recorded: u64,
 }
 
 /// Training episodes of a generation that ran ahead, in one batch with the
@@ -290,6 +293,7 @@ impl Experiment {
             pool,
             runner: None,
             prefetched: None,
+            recorded: 0,
         };
         exp.save_checkpoint()?;
         exp.write_status("running")?;
@@ -331,6 +335,7 @@ impl Experiment {
             pool,
             runner: None,
             prefetched: None,
+            recorded: ck.generation,
         };
         exp.write_status("running")?;
         Ok(exp)
@@ -344,9 +349,9 @@ impl Experiment {
     pub fn policy(&self) -> &Policy {
         &self.policy
     }
-    /// Completed generations.
+    /// Completed generations (metrics row written).
     pub fn generation(&self) -> u64 {
-        self.trainer.generation()
+        self.recorded
     }
     /// The run folder.
     pub fn run_dir(&self) -> &Path {
@@ -558,6 +563,7 @@ impl Experiment {
         self.metrics
             .append(&rec)
             .map_err(|e| run_dir_err(&self.run_dir.join(files::METRICS), e))?;
+        self.recorded = generation.index + 1;
         if self
             .trainer
             .generation()
@@ -631,6 +637,8 @@ impl Experiment {
 
     /// Writes the checkpoint of the current state.
     pub fn save_checkpoint(&self) -> Result<(), TrainError> {
+        // Only between generations: every told generation has its row.
+        debug_assert_eq!(self.recorded, self.trainer.generation());
         let ck = Checkpoint {
             format: CHECKPOINT_FORMAT,
             generation: self.trainer.generation(),
@@ -645,7 +653,7 @@ impl Experiment {
         let s = RunStatus {
             fgrl_version: env!("CARGO_PKG_VERSION").into(),
             status: status.into(),
-            generations_done: self.trainer.generation(),
+            generations_done: self.recorded,
             generations_target: self.config.run.generations,
         };
         write_atomic(

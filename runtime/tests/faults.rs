@@ -329,6 +329,10 @@ fn a_simulator_that_dies_at_every_start_stops_the_run_with_its_checkpoint() {
     assert!(status.contains("interrupted"), "{status}");
     let done = figures(&dir).len() - 1;
     assert!(done < 200, "stopped early");
+    // Stopped inside a batch (an evaluation with the next generation's
+    // episodes): the status counts the generations with a metrics row.
+    let status: serde_json::Value = serde_json::from_str(&status).unwrap();
+    assert_eq!(status["generations_done"], done as u64, "{status}");
     // The checkpoint is whole: the run continues from it in-process.
     let target = (done + 1).to_string();
     let o = Command::new(FGRL)
