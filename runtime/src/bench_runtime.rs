@@ -4,7 +4,8 @@
 //!   between this process and a peer (the same executable started as the
 //!   hidden `fgrl bench-peer`), each way one publish-subscribe sample plus
 //!   one event notification, the receiver blocked in [`Waiter`]'s `poll`:
-//!   the data plane's [`Sender`] / [`Receiver`] / [`Waiter`] and nothing else.
+//!   the data plane's [`Sender`](crate::ipc::Sender) / [`Receiver`](crate::ipc::Receiver) /
+//!   [`Waiter`] and nothing else.
 //! * `runtime.sim_policy_sim_us.{p50,p99}`: the simulator → policy →
 //!   simulator round trip inside a short `fgrl launch` of the config
 //!   (Walker FGNN by default), from its profile counters (policy compute

@@ -18,7 +18,7 @@ use crate::train::files;
 /// `fgrl launch`.
 #[derive(clap::Args, Debug)]
 pub struct LaunchArgs {
-    /// Run config (TOML) with a [processes] table.
+    /// Run config (TOML) with a `[processes]` table.
     #[arg(required_unless_present = "resume")]
     pub config: Option<PathBuf>,
     /// Override a config value, e.g. `--set processes.sim.count=2` (repeatable).
@@ -27,7 +27,7 @@ pub struct LaunchArgs {
     /// Master seed (same as `--set run.seed=N`).
     #[arg(long)]
     pub seed: Option<u64>,
-    /// Run folder (default: runs/<name>-s<seed>-<time>).
+    /// Run folder (default: runs/NAME-sSEED-TIME).
     #[arg(long)]
     pub out: Option<PathBuf>,
     /// Continue the run in this folder instead of starting one.

@@ -3,7 +3,7 @@
 //! Owns run configs ([`config`]), episodes ([`rollout`]: sim → policy → sim,
 //! per-level returns), the in-process training loop with its run folder
 //! ([`train`], [`metrics`]), evaluation trajectories ([`trajectory`]) and the
-//! benchmarks ([`bench`], [`bench_mujoco`], [`bench_runtime`],
+//! benchmarks ([`bench`](mod@bench), [`bench_mujoco`], [`bench_runtime`],
 //! [`bench_faults`]). The multi-process runtime is [`ipc`] (the shared-memory
 //! data plane and the wire protocol), [`roles`] (the simulator, policy and
 //! trainer processes), [`launch`] (the supervisor) and [`sim_client`] (the

@@ -37,7 +37,7 @@ enum Command {
         /// Master seed (same as `--set run.seed=N`).
         #[arg(long)]
         seed: Option<u64>,
-        /// Run folder (default: runs/<name>-s<seed>-<time>).
+        /// Run folder (default: runs/NAME-sSEED-TIME).
         #[arg(long)]
         out: Option<PathBuf>,
         /// No progress bar; print one line per generation.
@@ -112,7 +112,7 @@ enum Command {
         /// Largest n for full-covariance CMA-ES timings.
         #[arg(long, default_value_t = 5519)]
         full_max_dim: usize,
-        /// Output file (default: runs/bench/<suite>.jsonl).
+        /// Output file (default: runs/bench/SUITE.jsonl).
         #[arg(long)]
         out: Option<PathBuf>,
     },
