@@ -786,35 +786,26 @@ mod tests {
             ..ParamsHeader::default()
         };
         assert_eq!((h.num_jobs(), h.payload_sets()), (11, 5));
-        let eval = h.job(2);
-        assert_eq!(
-            (
-                eval.tag.generation,
-                eval.tag.phase,
-                eval.tag.set,
-                eval.tag.episode
-            ),
-            (2, Phase::Eval as u32, 0, 2)
-        );
-        assert_eq!(
-            (eval.seed, eval.payload_set),
-            (eval_episode_seed(9, 2, 2), 0)
-        );
+        let tag = |generation, phase: Phase, set, episode| EpisodeTag {
+            generation,
+            phase: phase as u32,
+            set,
+            episode,
+            reserved: 0,
+        };
+        let eval = Job {
+            tag: tag(2, Phase::Eval, 0, 2),
+            seed: eval_episode_seed(9, 2, 2),
+            payload_set: 0,
+        };
+        assert_eq!(h.job(2), eval);
         // Training job 5 (set 2, episode 1) is job 3 + 5 and reads payload set 3.
-        let train = h.job(8);
-        assert_eq!(
-            (
-                train.tag.generation,
-                train.tag.phase,
-                train.tag.set,
-                train.tag.episode
-            ),
-            (3, Phase::Train as u32, 2, 1)
-        );
-        assert_eq!(
-            (train.seed, train.payload_set),
-            (train_episode_seed(9, 3, 2, 1), 3)
-        );
+        let train = Job {
+            tag: tag(3, Phase::Train, 2, 1),
+            seed: train_episode_seed(9, 3, 2, 1),
+            payload_set: 3,
+        };
+        assert_eq!(h.job(8), train);
         let plain = ParamsHeader {
             lead_eval_episodes: 0,
             ..h
