@@ -10,6 +10,9 @@
 //!   simulator round trip inside a short `fgrl launch` of the config
 //!   (Walker FGNN by default), from its profile counters (policy compute
 //!   included), and its ratio to the raw ping-pong p50.
+//! * `runtime.transport_us.{p50,p99}` and `runtime.transport_over_raw.*`:
+//!   each batch's round trip less the policy's compute of that batch (the
+//!   `transport` hop), against the raw ping-pong at the same quantile.
 //! * `runtime.launch_over_train`: training throughput (env steps per second
 //!   of the generations after the first) of `fgrl launch` over in-process
 //!   `fgrl train` on the same config, the same cores and the same seeds:
@@ -78,12 +81,9 @@ pub fn runtime_suite(opts: &ClusteringBench, log: &mut BenchLog) -> anyhow::Resu
     );
     let raw = raw_ping_pong(ROUNDS)?;
     let raw_p50 = raw.value_at_quantile(0.5) as f64 / 1e3;
+    let raw_p99 = raw.value_at_quantile(0.99) as f64 / 1e3;
     log.record("runtime.raw_ping_pong_us.p50", raw_p50, "us");
-    log.record(
-        "runtime.raw_ping_pong_us.p99",
-        raw.value_at_quantile(0.99) as f64 / 1e3,
-        "us",
-    );
+    log.record("runtime.raw_ping_pong_us.p99", raw_p99, "us");
 
     let tmp = tempfile::tempdir()?;
     let sets = short_run(opts.generations);
@@ -121,10 +121,19 @@ pub fn runtime_suite(opts: &ClusteringBench, log: &mut BenchLog) -> anyhow::Resu
         Some("policy"),
     ));
     log.record("runtime.policy_compute_us.p50", compute.p50, "us");
+    // Per batch: the round trip less that batch's compute.
+    let transport = profile::summarize(&profile::merged(&profiles, Hop::Transport, Some("sim")));
+    log.record("runtime.transport_us.p50", transport.p50, "us");
+    log.record("runtime.transport_us.p99", transport.p99, "us");
     log.record(
-        "runtime.sim_policy_sim_minus_compute_over_raw.p50",
-        (rt.p50 - compute.p50).max(0.0) / raw_p50,
-        "x (transport share of the round trip over the raw ping-pong; target <= 2)",
+        "runtime.transport_over_raw.p50",
+        transport.p50 / raw_p50,
+        "x (round trip less the policy's compute of the same batch, over the raw ping-pong; target <= 2)",
+    );
+    log.record(
+        "runtime.transport_over_raw.p99",
+        transport.p99 / raw_p99,
+        "x (the same at p99, over the raw ping-pong's p99)",
     );
     log.record(
         "runtime.sim_policy_sim_over_raw.p50",

@@ -6,7 +6,9 @@
 //! the actions (`ActHeader::policy_recv_ns` / `policy_done_ns`), the simulator
 //! receives them, the trainer receives the returns (`ReturnsHeader::sent_ns`).
 //! The process that sees the end of a hop records its duration into an HDR
-//! histogram of that hop ([`Hop`]); it also keeps a window of raw events (the
+//! histogram of that hop ([`Hop`]); the simulator also counts each round
+//! trip less the policy's compute of that batch (`transport`, the runtime's
+//! own share of the round trip). Each process keeps a window of raw events (the
 //! first [`WINDOW_EVENTS`] hops from generation [`WINDOW_GENERATION`] on)
 //! for a Chrome trace.
 //!
@@ -69,10 +71,14 @@ pub enum Hop {
     ReturnsToTrainer = 6,
     /// Trainer sent a parameter batch → received its returns (trainer).
     Batch = 7,
+    /// The round trip less the policy's compute for that batch: what the
+    /// data plane and the runtime's bookkeeping cost (simulator). A
+    /// duration, not an interval: in the histograms, not in the trace.
+    Transport = 8,
 }
 
-/// Every hop, in table order.
-pub const HOPS: [Hop; 8] = [
+/// Every hop, in table order (which is also their numbering).
+pub const HOPS: [Hop; 9] = [
     Hop::SimToPolicy,
     Hop::PolicyCompute,
     Hop::PolicyToSim,
@@ -81,6 +87,7 @@ pub const HOPS: [Hop; 8] = [
     Hop::ParamsToPolicy,
     Hop::ReturnsToTrainer,
     Hop::Batch,
+    Hop::Transport,
 ];
 
 impl Hop {
@@ -95,13 +102,14 @@ impl Hop {
             Hop::ParamsToPolicy => "params_to_policy",
             Hop::ReturnsToTrainer => "returns_to_trainer",
             Hop::Batch => "batch",
+            Hop::Transport => "transport",
         }
     }
     /// The role whose process records this hop.
     pub fn recorder(self) -> &'static str {
         match self {
             Hop::SimToPolicy | Hop::PolicyCompute | Hop::ParamsToPolicy => "policy",
-            Hop::PolicyToSim | Hop::SimStep | Hop::RoundTrip => "sim",
+            Hop::PolicyToSim | Hop::SimStep | Hop::RoundTrip | Hop::Transport => "sim",
             Hop::ReturnsToTrainer | Hop::Batch => "trainer",
         }
     }
@@ -208,6 +216,11 @@ impl Profiler {
                 dur_ns: dur,
             });
         }
+    }
+
+    /// Counts a duration that is not one interval of time (no trace event).
+    pub fn record_duration(&mut self, hop: Hop, dur_ns: u64) {
+        self.hists[hop as usize].saturating_record(dur_ns);
     }
 
     /// The histogram of a hop.

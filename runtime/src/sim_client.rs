@@ -347,6 +347,11 @@ fn serve_session(
             }
             prof.record(Hop::PolicyToSim, h.policy_done_ns, recv_ns, 0, generation);
             prof.record(Hop::RoundTrip, h.obs_sent_ns, recv_ns, 0, generation);
+            if h.obs_sent_ns != 0 && h.policy_done_ns >= h.policy_recv_ns {
+                let compute = h.policy_done_ns - h.policy_recv_ns;
+                let round_trip = recv_ns.saturating_sub(h.obs_sent_ns);
+                prof.record_duration(Hop::Transport, round_trip.saturating_sub(compute));
+            }
             let actions = sample.payload();
             obs_tx.send(slots * obs_len, |obs| {
                 let mut out = ObsHeader {
