@@ -173,12 +173,17 @@ fn bench_runtime_writes_every_figure() {
         "runtime.raw_ping_pong_us.p99",
         "runtime.sim_policy_sim_us.p50",
         "runtime.sim_policy_sim_us.p99",
+        "runtime.transport_us.p50",
+        "runtime.transport_us.p99",
         "runtime.profile.record_ns",
     ] {
         assert!(value(name) > 0.0, "{name}");
     }
     assert!(value("runtime.raw_ping_pong_us.p99") >= value("runtime.raw_ping_pong_us.p50"));
     assert!(value("runtime.sim_policy_sim_us.p99") >= value("runtime.sim_policy_sim_us.p50"));
+    assert!(value("runtime.transport_us.p99") >= value("runtime.transport_us.p50"));
+    // The transport is the round trip less the compute of the same batches.
+    assert!(value("runtime.transport_us.p50") <= value("runtime.sim_policy_sim_us.p50"));
     let ratio = value("runtime.launch_over_train");
     assert!(ratio > 0.0 && ratio.is_finite(), "{ratio}");
     for l in &lines {
