@@ -392,7 +392,7 @@ impl Experiment {
                 self.write_status("interrupted")?;
                 return Ok(false);
             }
-            let rec = self.step_generation()?;
+            let rec = self.generation_step(Some(stop))?;
             observe(&rec);
         }
         self.save_checkpoint()?;
@@ -411,6 +411,15 @@ impl Experiment {
     /// generation's candidates as pending (CMA-ES hands out the same ones
     /// until told), so a resumed run asks for the same candidates again.
     pub fn step_generation(&mut self) -> Result<GenerationRecord, TrainError> {
+        self.generation_step(None)
+    }
+
+    /// [`Experiment::step_generation`]; once `stop` is raised, the next
+    /// generation's episodes are not run ahead (they would be thrown away).
+    fn generation_step(
+        &mut self,
+        stop: Option<&AtomicBool>,
+    ) -> Result<GenerationRecord, TrainError> {
         if self.runner.is_none() && self.proto.is_external() {
             return Err(SetupError::Config(format!(
                 "env.kind = \"external\" ({:?}): its simulators run in other processes; train it with `fgrl launch`",
@@ -472,7 +481,8 @@ impl Experiment {
                 run_seed: self.config.run.seed,
                 common_seeds: self.config.run.common_seeds,
             };
-            let results = if self.trainer.generation() < self.config.run.generations {
+            let stopping = stop.is_some_and(|s| s.load(Ordering::SeqCst));
+            let results = if self.trainer.generation() < self.config.run.generations && !stopping {
                 let t = Instant::now();
                 let next = self.trainer.ask();
                 let ask_seconds = t.elapsed().as_secs_f64();
