@@ -4,7 +4,7 @@
 //! config). "Solved" is the paper's criterion: the running mean of the last 20
 //! evaluation success rates (64 episodes each, with the CMA means) exceeds 95%.
 //! Measured here: first generation at >= 95% success 78, solved at generation
-//! 115 (one to two minutes on 2 cores).
+//! 115 (about 20 s on 2 cores).
 
 mod common;
 
