@@ -252,7 +252,7 @@ struct Work {
 
 /// The parameter vectors (one per level) of `job` in a batch's payload.
 fn params_in<'a>(header: &ParamsHeader, params: &'a [f32], job: usize) -> [&'a [f32]; MAX_LEVELS] {
-    let mut at = header.job(job).payload_set * header.set_len();
+    let mut at = header.payload_set(job) * header.set_len();
     let mut out: [&[f32]; MAX_LEVELS] = [&[]; MAX_LEVELS];
     for (l, o) in out.iter_mut().enumerate().take(header.num_levels as usize) {
         let n = header.level_sizes[l] as usize;

@@ -265,3 +265,23 @@ pub fn train_episode_seed(run_seed: u64, generation: u64, who: u64, episode: u64
 pub fn eval_episode_seed(run_seed: u64, generation: u64, episode: u64) -> u64 {
     mix_seed(&[run_seed, generation, 2, episode])
 }
+
+/// Seed of episode `episode` of parameter set `set` in a batch of generation
+/// `generation`: [`eval_episode_seed`] for an evaluation, else
+/// [`train_episode_seed`] (every set shares the seeds with `common_seeds`).
+/// The one rule of the in-process loop and of the policy process.
+pub fn batch_episode_seed(
+    run_seed: u64,
+    generation: u64,
+    eval: bool,
+    common_seeds: bool,
+    set: u64,
+    episode: u64,
+) -> u64 {
+    if eval {
+        eval_episode_seed(run_seed, generation, episode)
+    } else {
+        let who = if common_seeds { 0 } else { set };
+        train_episode_seed(run_seed, generation, who, episode)
+    }
+}

@@ -26,8 +26,7 @@ use fgrl_trainer::{
 use crate::config::RunConfig;
 use crate::metrics::{GenerationRecord, MetricsCsv};
 use crate::rollout::{
-    build_hierarchy, eval_episode_seed, mix_seed, train_episode_seed, EnvPrototype, EpisodeResult,
-    SetupError, Slot,
+    batch_episode_seed, build_hierarchy, mix_seed, EnvPrototype, EpisodeResult, SetupError, Slot,
 };
 
 /// Errors of a training run.
@@ -192,13 +191,14 @@ impl EpisodeBatch<'_> {
             j / self.episodes_per_set,
             (j % self.episodes_per_set) as u64,
         );
-        let seed = match self.phase {
-            BatchPhase::Train => {
-                let who = if self.common_seeds { 0 } else { set as u64 };
-                train_episode_seed(self.run_seed, self.generation, who, episode)
-            }
-            BatchPhase::Eval => eval_episode_seed(self.run_seed, self.generation, episode),
-        };
+        let seed = batch_episode_seed(
+            self.run_seed,
+            self.generation,
+            self.phase == BatchPhase::Eval,
+            self.common_seeds,
+            set as u64,
+            episode,
+        );
         (set, seed)
     }
 }

@@ -34,7 +34,9 @@
 
 use iceoryx2::prelude::ZeroCopySend;
 
-use crate::rollout::{eval_episode_seed, train_episode_seed};
+#[cfg(test)]
+use crate::rollout::train_episode_seed;
+use crate::rollout::{batch_episode_seed, eval_episode_seed};
 
 /// Version of the protocol; bump on any change of meaning or layout.
 pub const PROTOCOL_VERSION: u32 = 3;
@@ -158,6 +160,16 @@ impl ParamsHeader {
     pub fn payload_sets(&self) -> usize {
         self.num_sets as usize + usize::from(self.lead_eval_episodes > 0)
     }
+    /// The index in the payload of job `j`'s parameter set (what [`Self::job`]
+    /// gives as `payload_set`, without deriving the tag and the seed).
+    pub fn payload_set(&self, j: usize) -> usize {
+        let lead = self.lead_eval_episodes as usize;
+        if j < lead {
+            0
+        } else {
+            (j - lead) / self.episodes_per_set.max(1) as usize + usize::from(lead > 0)
+        }
+    }
     /// What job `j` runs: its tag, its seed and its set's index in the payload.
     pub fn job(&self, j: usize) -> Job {
         let lead = self.lead_eval_episodes as usize;
@@ -172,7 +184,7 @@ impl ParamsHeader {
                     reserved: 0,
                 },
                 seed: eval_episode_seed(self.run_seed, generation, j as u64),
-                payload_set: 0,
+                payload_set: self.payload_set(j),
             };
         }
         let eps = self.episodes_per_set.max(1) as usize;
@@ -186,21 +198,19 @@ impl ParamsHeader {
                 reserved: 0,
             },
             seed: self.episode_seed(set, episode),
-            payload_set: set + usize::from(lead > 0),
+            payload_set: self.payload_set(j),
         }
     }
     /// The seed of episode `episode` of set `set` (the in-process trainer's rule).
     pub fn episode_seed(&self, set: usize, episode: usize) -> u64 {
-        if self.phase == Phase::Eval as u32 {
-            eval_episode_seed(self.run_seed, self.generation, episode as u64)
-        } else {
-            let who = if self.common_seeds != 0 {
-                0
-            } else {
-                set as u64
-            };
-            train_episode_seed(self.run_seed, self.generation, who, episode as u64)
-        }
+        batch_episode_seed(
+            self.run_seed,
+            self.generation,
+            self.phase == Phase::Eval as u32,
+            self.common_seeds != 0,
+            set as u64,
+            episode as u64,
+        )
     }
 }
 
