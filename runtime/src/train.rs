@@ -16,7 +16,7 @@ use std::time::Instant;
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
-use fgrl_policy::Policy;
+use fgrl_policy::{Policy, RewardConfig};
 use fgrl_trainer::checkpoint::{write_atomic, CHECKPOINT_FORMAT};
 use fgrl_trainer::{
     BestParams, Checkpoint, Checkpointer, FileCheckpointer, Generation, PopulationTrainer,
@@ -611,31 +611,22 @@ impl Experiment {
     /// The jobs of `batches`, in order, as one parallel loop on the pool;
     /// the results of each batch in job order.
     fn run_in_pool(&self, batches: &[&EpisodeBatch]) -> Vec<Vec<EpisodeResult>> {
-        let jobs: Vec<(usize, usize, u64)> = batches
+        let jobs: Vec<(&[Vec<f32>], u64)> = batches
             .iter()
-            .enumerate()
-            .flat_map(|(b, batch)| {
+            .flat_map(|batch| {
                 (0..batch.num_jobs()).map(move |j| {
                     let (set, seed) = batch.job(j);
-                    (b, set, seed)
+                    (batch.param_sets[set].as_slice(), seed)
                 })
             })
             .collect();
-        let (proto, policy, reward) = (&self.proto, &self.policy, &self.config.reward);
-        let mut flat: Vec<EpisodeResult> = self.pool.install(|| {
-            jobs.par_iter()
-                .map_init(
-                    || Slot::new(proto, policy),
-                    |slot, &(b, set, seed)| {
-                        let params: Vec<&[f32]> = batches[b].param_sets[set]
-                            .iter()
-                            .map(|p| p.as_slice())
-                            .collect();
-                        slot.run_episode(policy, &params, reward, seed)
-                    },
-                )
-                .collect()
-        });
+        let mut flat = run_episodes(
+            &self.pool,
+            &self.proto,
+            &self.policy,
+            &self.config.reward,
+            &jobs,
+        );
         let mut out: Vec<Vec<EpisodeResult>> = batches
             .iter()
             .rev()
@@ -683,17 +674,30 @@ pub fn evaluate(
     params: &[Vec<f32>],
     seeds: &[u64],
 ) -> EvalSummary {
-    let refs: Vec<&[f32]> = params.iter().map(|p| p.as_slice()).collect();
-    let results: Vec<EpisodeResult> = pool.install(|| {
-        seeds
-            .par_iter()
+    let jobs: Vec<(&[Vec<f32>], u64)> = seeds.iter().map(|&s| (params, s)).collect();
+    summarize(&run_episodes(pool, proto, policy, &config.reward, &jobs))
+}
+
+/// Runs each `(parameter set, seed)` episode on the pool, a slot per
+/// thread; the results in job order.
+fn run_episodes(
+    pool: &rayon::ThreadPool,
+    proto: &EnvPrototype,
+    policy: &Policy,
+    reward: &RewardConfig,
+    jobs: &[(&[Vec<f32>], u64)],
+) -> Vec<EpisodeResult> {
+    pool.install(|| {
+        jobs.par_iter()
             .map_init(
                 || Slot::new(proto, policy),
-                |slot, &s| slot.run_episode(policy, &refs, &config.reward, s),
+                |slot, &(set, seed)| {
+                    let params: Vec<&[f32]> = set.iter().map(|p| p.as_slice()).collect();
+                    slot.run_episode(policy, &params, reward, seed)
+                },
             )
             .collect()
-    });
-    summarize(&results)
+    })
 }
 
 /// Means, success rate and NMI median of a set of episodes.
