@@ -229,7 +229,7 @@ pub fn faults_suite(opts: &ClusteringBench, log: &mut BenchLog) -> anyhow::Resul
     // Generations with a kill run longer; the excess over the median
     // generation, less the same excess of the untouched run, per kill.
     let excess = |d: &Path| -> anyhow::Result<f64> {
-        let mut w = gen_walls(&f(d)?);
+        let mut w = metrics_column(d, "wall_seconds")?;
         let m = median(&mut w);
         Ok(w.iter()
             .filter(|x| x.is_finite())
@@ -247,18 +247,4 @@ pub fn faults_suite(opts: &ClusteringBench, log: &mut BenchLog) -> anyhow::Resul
         "1 when the killed run's metrics equal the untouched run's",
     );
     Ok(())
-}
-
-/// The `wall_seconds` of every generation in metrics.csv.
-fn gen_walls(text: &str) -> Vec<f64> {
-    let mut lines = text.lines();
-    let Some(col) = lines
-        .next()
-        .and_then(|h| h.split(',').position(|c| c == "wall_seconds"))
-    else {
-        return vec![];
-    };
-    lines
-        .filter_map(|l| l.split(',').nth(col)?.parse().ok())
-        .collect()
 }
