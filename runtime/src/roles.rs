@@ -34,7 +34,7 @@ use crate::ipc::protocol::{
     ObsHeader, ParamsHeader, Phase, ReturnsHeader, SlotCommand, SlotReport, ANY_SEAT,
     LAYOUT_FINGERPRINT, MAX_LEVELS, PROTOCOL_VERSION,
 };
-use crate::ipc::{IpcError, Ports, Receiver, RunNode, Sender, Waiter, Wake, LIVENESS_TICK};
+use crate::ipc::{self, IpcError, Ports, Receiver, RunNode, Sender, Waiter, Wake, LIVENESS_TICK};
 use crate::metrics::GenerationRecord;
 use crate::profile::{Hop, Profiler};
 use crate::rollout::{EnvPrototype, EpisodeResult, SetupError};
@@ -750,13 +750,12 @@ fn control_loop(
     hello(None)?;
     // Which channels to look at: bit 0 params, bit 1 join, bit 2 the lanes.
     let mut woken: u128 = u128::MAX;
-    let has = |woken: u128, bit: u32| woken & (1 << bit) != 0;
     loop {
         if stop.load(Ordering::SeqCst) {
             return Ok(());
         }
         // Simulators asking to join.
-        while has(woken, 1) {
+        while ipc::woken(woken, 1) {
             let Some(sample) = join_rx.try_receive()? else {
                 break;
             };
@@ -850,7 +849,7 @@ fn control_loop(
         }
 
         // Parameter batches from the trainer.
-        while has(woken, 0) {
+        while ipc::woken(woken, 0) {
             let Some(sample) = params_rx.try_receive()? else {
                 break;
             };
@@ -920,7 +919,7 @@ fn control_loop(
             drop(sh);
             wake_all()?;
         }
-        if has(woken, 2) {
+        if ipc::woken(woken, 2) {
             while control_rx.try_receive()?.is_some() {}
         }
 
@@ -953,9 +952,9 @@ fn control_loop(
                     lost.push((li, e, true));
                 }
             }
-            let mut woke = Vec::new();
+            let requeued = !lost.is_empty();
             for (li, reason, kill) in lost.into_iter().rev() {
-                woke.push(drop_link(&mut sh, li, &reason, kill).lane);
+                drop_link(&mut sh, li, &reason, kill);
             }
             if sh.links.iter().any(|l| l.ready) || sh.work.is_none() {
                 last_served = Instant::now();
@@ -968,7 +967,6 @@ fn control_loop(
                 )));
             }
             let idle = sh.work.is_none();
-            let requeued = !woke.is_empty();
             drop(sh);
             if idle {
                 hello(None)?;
@@ -1039,7 +1037,7 @@ fn lane_loop(ctx: &PolicyCtx<'_>, lane: usize, stop: &AtomicBool) -> Result<(), 
     let (obs_len, act_len, levels) = (ctx.obs_len, ctx.act_len, ctx.levels);
     let mut woken: u128 = u128::MAX;
     loop {
-        if woken & 1 != 0 {
+        if ipc::woken(woken, 0) {
             while wake_rx.try_receive()?.is_some() {}
         }
         // New links, dropped links, a replaced batch, jobs for idle links.
@@ -1112,7 +1110,7 @@ fn lane_loop(ctx: &PolicyCtx<'_>, lane: usize, stop: &AtomicBool) -> Result<(), 
         // Observation batches of this lane's simulators.
         let mut finished_batch = false;
         'links: for (li, link) in links.iter_mut().enumerate() {
-            if !(li + 1 >= 127 || woken & (1 << (li + 1)) != 0) {
+            if !ipc::woken(woken, li + 1) {
                 continue;
             }
             if link.ready && !link.obs_rx.connected() {
@@ -1225,16 +1223,14 @@ fn lane_loop(ctx: &PolicyCtx<'_>, lane: usize, stop: &AtomicBool) -> Result<(), 
                                 seed: 0,
                                 tag: slot.tag,
                             },
-                            (Next::Finished(r), Some(w)) => {
-                                if let Some(j) = slot.job.take() {
-                                    w.results[j] = Some(r);
-                                    w.done += 1;
+                            (next, Some(w)) => {
+                                // Finished or idle: record, then the next job.
+                                if let Next::Finished(r) = next {
+                                    if let Some(j) = slot.job.take() {
+                                        w.results[j] = Some(r);
+                                        w.done += 1;
+                                    }
                                 }
-                                let c = w.assign(&mut sh.links[meta_i].jobs[k]);
-                                set_job(slot, c, sh.links[meta_i].jobs[k]);
-                                c
-                            }
-                            (Next::Idle, Some(w)) => {
                                 let c = w.assign(&mut sh.links[meta_i].jobs[k]);
                                 set_job(slot, c, sh.links[meta_i].jobs[k]);
                                 c

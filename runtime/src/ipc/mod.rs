@@ -593,3 +593,9 @@ impl Waiter {
         Ok(woke)
     }
 }
+
+/// True when listener `i` may have an event in a [`Waiter::wait_which`]
+/// result; always for listeners from the 128th on, which share one bit.
+pub fn woken(bits: u128, i: usize) -> bool {
+    i >= 127 || bits & (1 << i) != 0
+}
