@@ -20,14 +20,6 @@ pub fn dot(a: &[f32], b: &[f32]) -> f32 {
     (acc[0] + acc[4]) + (acc[1] + acc[5]) + (acc[2] + acc[6]) + (acc[3] + acc[7]) + tail
 }
 
-/// `y += a * x`.
-#[inline(always)]
-pub fn axpy(a: f32, x: &[f32], y: &mut [f32]) {
-    for (yi, xi) in y.iter_mut().zip(x) {
-        *yi += a * xi;
-    }
-}
-
 /// `y += Wᵀ x` for an input-major weight `w` (`x.len()` rows of `y.len()` values).
 #[inline]
 pub fn gemv_acc(w: &[f32], x: &[f32], y: &mut [f32]) {
@@ -358,6 +350,13 @@ mod tests {
         let b: Vec<f32> = (0..37).map(|i| 1.0 - i as f32 * 0.05).collect();
         let naive: f32 = a.iter().zip(&b).map(|(x, y)| x * y).sum();
         assert!((dot(&a, &b) - naive).abs() < 1e-4);
+    }
+
+    /// `y += a * x`: the row-by-row product the blocked kernels replace.
+    fn axpy(a: f32, x: &[f32], y: &mut [f32]) {
+        for (yi, xi) in y.iter_mut().zip(x) {
+            *yi += a * xi;
+        }
     }
 
     /// The blocked product is bit-identical to row-by-row axpy for every width.
