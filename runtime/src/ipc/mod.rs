@@ -506,9 +506,9 @@ impl<T: Element, H: Header> Receiver<T, H> {
 /// Not an iceoryx2 WaitSet: a WaitSet's attachments borrow the listeners,
 /// so a loop whose receivers change (a policy lane as simulators join) has to
 /// attach them anew for every wait, and each attachment costs iceoryx2 about
-/// six syscalls, among them reading `/proc/sys/fs/epoll/max_user_watches`:
-/// three attachments per simulator step, most of the data plane's kernel
-/// time. `poll` takes the descriptors as they are, in one syscall. The
+/// six syscalls, among them reading `/proc/sys/fs/epoll/max_user_watches`,
+/// and a lane and its simulator made three per step. `poll` takes the
+/// descriptors as they are, in one syscall. The
 /// listeners' events are level-triggered either way (a pending datagram).
 pub struct Waiter {
     fds: std::cell::RefCell<Vec<libc::pollfd>>,
