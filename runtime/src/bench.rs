@@ -155,7 +155,8 @@ fn clustering_throughput(opts: &ClusteringBench, log: &mut BenchLog) -> anyhow::
 
 fn clustering_generations(opts: &ClusteringBench, log: &mut BenchLog) -> anyhow::Result<()> {
     let mut config = RunConfig::load(opts.config, &[])?;
-    config.run.generations = opts.generations;
+    config.run.generations = Some(opts.generations);
+    config.run.max_env_steps = None;
     let dir = tempfile::tempdir()?;
     let mut exp = Experiment::create(config, dir.path())?;
     let stop = AtomicBool::new(false);

@@ -35,8 +35,13 @@ pub struct RunSection {
     /// Master seed: optimisers use `seed + level`, episodes derive theirs from it.
     #[serde(default = "default_seed")]
     pub seed: u64,
-    /// Generations to train.
-    pub generations: u64,
+    /// Generations to train; optional when `max_env_steps` bounds the run.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub generations: Option<u64>,
+    /// Environment-step budget (training and evaluation steps): the run
+    /// stops after the first generation whose total reaches it.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub max_env_steps: Option<u64>,
     /// Training episodes per candidate (their returns are averaged).
     #[serde(default = "one")]
     pub episodes_per_candidate: usize,
@@ -52,6 +57,20 @@ pub struct RunSection {
     /// Write a checkpoint every this many generations (and at the end / on Ctrl-C).
     #[serde(default = "one_u64")]
     pub checkpoint_every: u64,
+}
+
+impl RunSection {
+    /// The generation limit (unbounded when only `max_env_steps` is set).
+    pub fn generation_limit(&self) -> u64 {
+        self.generations.unwrap_or(u64::MAX)
+    }
+
+    /// True once a run with `generations` done and `env_steps` taken has
+    /// reached either of its limits.
+    pub fn budget_reached(&self, generations: u64, env_steps: u64) -> bool {
+        generations >= self.generation_limit()
+            || self.max_env_steps.is_some_and(|max| env_steps >= max)
+    }
 }
 
 fn default_seed() -> u64 {
@@ -214,8 +233,16 @@ impl RunConfig {
 
     /// Checks cross-field rules; the message names the field.
     pub fn validate(&self) -> Result<(), String> {
-        if self.run.generations == 0 {
-            return Err("run.generations must be at least 1".into());
+        match (self.run.generations, self.run.max_env_steps) {
+            (None, None) => {
+                return Err(
+                    "run.generations or run.max_env_steps must be set (the run needs a limit)"
+                        .into(),
+                )
+            }
+            (Some(0), _) => return Err("run.generations must be at least 1".into()),
+            (_, Some(0)) => return Err("run.max_env_steps must be at least 1".into()),
+            _ => {}
         }
         if self.run.episodes_per_candidate == 0 {
             return Err("run.episodes_per_candidate must be at least 1".into());

@@ -51,6 +51,9 @@ enum Command {
         /// New generation target (default: the config's).
         #[arg(long)]
         generations: Option<u64>,
+        /// New environment-step budget (default: the config's `run.max_env_steps`).
+        #[arg(long)]
+        max_env_steps: Option<u64>,
         /// No progress bar.
         #[arg(long)]
         quiet: bool,
@@ -211,15 +214,16 @@ fn run_command(command: Command) -> Result<()> {
         Command::Resume {
             run_dir,
             generations,
+            max_env_steps,
             quiet,
         } => {
             let stop = install_ctrl_c()?;
-            let mut exp = Experiment::resume(&run_dir, generations)?;
+            let mut exp = Experiment::resume_with(&run_dir, generations, max_env_steps)?;
             eprintln!(
-                "fgrl: resuming {} at generation {}/{}",
+                "fgrl: resuming {} at generation {}{}",
                 run_dir.display(),
                 exp.generation(),
-                exp.config().run.generations
+                limits(exp.config())
             );
             drive(&mut exp, &stop, quiet)
         }
@@ -313,28 +317,68 @@ fn describe(r: &GenerationRecord) -> String {
     s
 }
 
+/// " of N generations" and/or " of S env steps": the run's limits, for messages.
+fn limits(cfg: &RunConfig) -> String {
+    let mut s = String::new();
+    if let Some(g) = cfg.run.generations {
+        s += &format!(" of {g} generations");
+    }
+    if let Some(m) = cfg.run.max_env_steps {
+        s += &format!("{} {m} env steps", if s.is_empty() { " of" } else { " or" });
+    }
+    s
+}
+
 fn drive(exp: &mut Experiment, stop: &AtomicBool, quiet: bool) -> Result<()> {
+    // A step budget is the bar's unit when there is one: generations then
+    // vary in length and their number is not known in advance.
+    let budget = exp.config().run.max_env_steps;
     let target = exp.config().run.generations;
+    let (length, template) = match budget {
+        Some(steps) => (
+            steps,
+            "{spinner} {human_pos}/{human_len} steps [{bar:30}] {elapsed_precise} ETA {eta} {msg}",
+        ),
+        None => (
+            target.unwrap_or(u64::MAX),
+            "{spinner} gen {pos}/{len} [{bar:30}] {elapsed_precise} ETA {eta} {msg}",
+        ),
+    };
     let bar = if quiet {
         ProgressBar::hidden()
     } else {
-        let b = ProgressBar::new(target);
+        let b = ProgressBar::new(length);
         b.set_style(
-            ProgressStyle::with_template(
-                "{spinner} gen {pos}/{len} [{bar:30}] {elapsed_precise} ETA {eta} {msg}",
-            )
-            .expect("valid template")
-            .progress_chars("=> "),
+            ProgressStyle::with_template(template)
+                .expect("valid template")
+                .progress_chars("=> "),
         );
         b
     };
-    bar.set_position(exp.generation());
+    let position = |generation: u64, steps: u64| {
+        if budget.is_some() {
+            steps.min(length)
+        } else {
+            generation
+        }
+    };
+    bar.set_position(position(exp.generation(), exp.progress().env_steps));
     let print_lines = quiet || bar.is_hidden();
+    let of = target.map_or(String::new(), |t| format!("/{t}"));
     let finished = exp.run(stop, |r| {
-        bar.set_position(r.generation + 1);
-        bar.set_message(describe(r));
+        bar.set_position(position(r.generation + 1, r.total_env_steps));
+        let mut line = describe(r);
+        if budget.is_some() {
+            line = format!("gen {} | {line}", r.generation + 1);
+        }
+        bar.set_message(line);
         if print_lines {
-            eprintln!("gen {}/{}: {}", r.generation + 1, target, describe(r));
+            eprintln!(
+                "gen {}{of}: {} | {} env steps",
+                r.generation + 1,
+                describe(r),
+                r.total_env_steps
+            );
         }
     })?;
     bar.finish();

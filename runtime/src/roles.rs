@@ -1629,7 +1629,7 @@ pub fn run_trainer(
         }
     };
     exp.set_runner(Box::new(runner));
-    let target = exp.config().run.generations;
+    let target = exp.config().run.generation_limit();
     let never = AtomicBool::new(false);
     let result = exp.run(&never, |r| observe(r, target));
     if let Some(mut r) = exp.take_runner() {

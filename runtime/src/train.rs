@@ -85,8 +85,15 @@ pub struct RunStatus {
     pub status: String,
     /// Completed generations.
     pub generations_done: u64,
-    /// Generations the run aims for.
-    pub generations_target: u64,
+    /// Generations the run aims for (absent when only the step budget bounds it).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub generations_target: Option<u64>,
+    /// Environment steps taken so far (training and evaluation).
+    #[serde(default)]
+    pub env_steps_done: u64,
+    /// The run's environment-step budget, if it has one.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub max_env_steps: Option<u64>,
 }
 
 /// Summary of an evaluation of one parameter set.
@@ -302,10 +309,22 @@ impl Experiment {
 
     /// Reopens a run folder at its latest checkpoint; `generations` extends the target.
     pub fn resume(run_dir: &Path, generations: Option<u64>) -> Result<Self, TrainError> {
+        Self::resume_with(run_dir, generations, None)
+    }
+
+    /// [`Experiment::resume`], also replacing the environment-step budget.
+    pub fn resume_with(
+        run_dir: &Path,
+        generations: Option<u64>,
+        max_env_steps: Option<u64>,
+    ) -> Result<Self, TrainError> {
         let config_path = run_dir.join(files::CONFIG);
         let mut config = RunConfig::load(&config_path, &[])?;
         if let Some(g) = generations {
-            config.run.generations = g;
+            config.run.generations = Some(g);
+        }
+        if let Some(s) = max_env_steps {
+            config.run.max_env_steps = Some(s);
         }
         let (proto, policy) = build_parts(&config)?;
         let checkpointer = FileCheckpointer::new(run_dir.join(files::CHECKPOINT));
@@ -386,7 +405,7 @@ impl Experiment {
         stop: &AtomicBool,
         mut observe: impl FnMut(&GenerationRecord),
     ) -> Result<bool, TrainError> {
-        while self.trainer.generation() < self.config.run.generations {
+        while !self.budget_reached() {
             if stop.load(Ordering::SeqCst) {
                 self.save_checkpoint()?;
                 self.write_status("interrupted")?;
@@ -398,6 +417,13 @@ impl Experiment {
         self.save_checkpoint()?;
         self.write_status("finished")?;
         Ok(true)
+    }
+
+    /// True once the run has reached its generation limit or its step budget.
+    pub fn budget_reached(&self) -> bool {
+        self.config
+            .run
+            .budget_reached(self.trainer.generation(), self.progress.env_steps)
     }
 
     /// Runs one generation: ask, episodes, tell, evaluation, metrics, checkpoint.
@@ -482,7 +508,14 @@ impl Experiment {
                 common_seeds: self.config.run.common_seeds,
             };
             let stopping = stop.is_some_and(|s| s.load(Ordering::SeqCst));
-            let results = if self.trainer.generation() < self.config.run.generations && !stopping {
+            // No generation follows when this one reaches a limit whatever
+            // its evaluation takes (with a step budget, an evaluation that
+            // crosses it makes the episodes run ahead go unused).
+            let last = self.config.run.budget_reached(
+                self.trainer.generation(),
+                self.progress.env_steps + train_steps,
+            );
+            let results = if !last && !stopping {
                 let t = Instant::now();
                 let next = self.trainer.ask();
                 let ask_seconds = t.elapsed().as_secs_f64();
@@ -580,6 +613,7 @@ impl Experiment {
             .is_multiple_of(self.config.run.checkpoint_every)
         {
             self.save_checkpoint()?;
+            self.write_status("running")?;
         }
         Ok(rec)
     }
@@ -656,6 +690,8 @@ impl Experiment {
             status: status.into(),
             generations_done: self.recorded,
             generations_target: self.config.run.generations,
+            env_steps_done: self.progress.env_steps,
+            max_env_steps: self.config.run.max_env_steps,
         };
         write_atomic(
             &self.run_dir.join(files::STATUS),

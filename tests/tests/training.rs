@@ -141,3 +141,56 @@ fn every_model_trains_a_few_generations() {
         assert_eq!(best.params.len(), exp.policy().num_levels(), "{model}");
     }
 }
+
+/// `run.max_env_steps`: the run stops after the first generation whose total
+/// reaches the budget, and the generations it ran are those of an unbounded
+/// run (the episodes run ahead for a generation that never comes are unused).
+#[test]
+fn step_budget_stops_after_the_first_generation_that_reaches_it() {
+    let whole = tempfile::tempdir().unwrap();
+    let mut exp = Experiment::create(
+        common::config("configs/clustering/fgnn.toml", SMALL),
+        whole.path(),
+    )
+    .unwrap();
+    assert!(exp.run(&AtomicBool::new(false), |_| {}).unwrap());
+    let rows = common::deterministic_rows(&whole.path().join(files::METRICS));
+    let header = std::fs::read_to_string(whole.path().join(files::METRICS)).unwrap();
+    let total_col = header
+        .lines()
+        .next()
+        .unwrap()
+        .split(',')
+        .filter(|h| !h.contains("seconds"))
+        .position(|h| h == "total_env_steps")
+        .unwrap();
+    let totals: Vec<u64> = rows.iter().map(|r| r[total_col].parse().unwrap()).collect();
+    // A budget one step past generation 2's total ends with generation 3;
+    // generation 3's exact total ends there too.
+    for (budget, last) in [(totals[2] + 1, 3usize), (totals[3], 3), (totals[0], 0)] {
+        let cut = tempfile::tempdir().unwrap();
+        let mut o = SMALL.to_vec();
+        let b = format!("run.max_env_steps={budget}");
+        o.push(&b);
+        o.push("run.generations=1000");
+        let mut exp = Experiment::create(
+            common::config("configs/clustering/fgnn.toml", &o),
+            cut.path(),
+        )
+        .unwrap();
+        assert!(exp.run(&AtomicBool::new(false), |_| {}).unwrap());
+        assert_eq!(exp.generation(), last as u64 + 1, "budget {budget}");
+        let got = common::deterministic_rows(&cut.path().join(files::METRICS));
+        assert_eq!(got, rows[..=last], "budget {budget}");
+        let status = std::fs::read_to_string(cut.path().join(files::STATUS)).unwrap();
+        assert!(status.contains("finished"), "{status}");
+    }
+    // Without a generation limit the budget alone bounds the run.
+    let only = tempfile::tempdir().unwrap();
+    let mut cfg = common::config("configs/clustering/fgnn.toml", SMALL);
+    cfg.run.generations = None;
+    cfg.run.max_env_steps = Some(totals[1]);
+    let mut exp = Experiment::create(cfg, only.path()).unwrap();
+    assert!(exp.run(&AtomicBool::new(false), |_| {}).unwrap());
+    assert_eq!(exp.generation(), 2);
+}
