@@ -42,6 +42,10 @@ pub struct RunSection {
     /// stops after the first generation whose total reaches it.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub max_env_steps: Option<u64>,
+    /// Stop once the task counts as solved ([`crate::metrics::solved`]:
+    /// the mean success of the last 20 evaluations above 95 %).
+    #[serde(default, skip_serializing_if = "is_false")]
+    pub stop_when_solved: bool,
     /// Training episodes per candidate (their returns are averaged).
     #[serde(default = "one")]
     pub episodes_per_candidate: usize,
@@ -71,6 +75,10 @@ impl RunSection {
         generations >= self.generation_limit()
             || self.max_env_steps.is_some_and(|max| env_steps >= max)
     }
+}
+
+fn is_false(b: &bool) -> bool {
+    !*b
 }
 
 fn default_seed() -> u64 {

@@ -29,5 +29,6 @@ pub mod profile;
 pub mod roles;
 pub mod rollout;
 pub mod sim_client;
+pub mod sweep;
 pub mod train;
 pub mod trajectory;

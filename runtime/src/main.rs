@@ -73,6 +73,23 @@ enum Command {
         #[arg(long, value_name = "FILE")]
         trajectory: Option<PathBuf>,
     },
+    /// Run a grid of training runs from a sweep file (resumable: run it again to continue).
+    Sweep {
+        /// Sweep file (TOML): a base config, axes of values, variants, seeds.
+        sweep: PathBuf,
+        /// Sweep folder (default: the file's `sweep.out`, else runs/sweeps/NAME).
+        #[arg(long)]
+        out: Option<PathBuf>,
+        /// Cells at once (default: the file's `sweep.parallel`, else cores / threads).
+        #[arg(long)]
+        parallel: Option<usize>,
+        /// List the cells and their state, run nothing.
+        #[arg(long)]
+        dry_run: bool,
+        /// No progress bar; one line per cell event.
+        #[arg(long)]
+        quiet: bool,
+    },
     /// Start a run as separate trainer, policy and simulator processes over shared memory.
     Launch(fgrl_runtime::cli::LaunchArgs),
     /// A simulator process of a launched run.
@@ -172,6 +189,13 @@ fn run_command(command: Command) -> Result<()> {
         | Command::BenchPeer { .. } => {
             unreachable!("handled in real_main")
         }
+        Command::Sweep {
+            sweep,
+            out,
+            parallel,
+            dry_run,
+            quiet,
+        } => sweep_cmd(&sweep, out, parallel, dry_run, quiet),
         Command::Profile { run_dir, trace } => {
             let (table, path) = fgrl_runtime::profile::profile_cmd(&run_dir, trace.as_deref())?;
             print!("{table}");
@@ -288,6 +312,100 @@ fn run_command(command: Command) -> Result<()> {
                 },
             )
         }
+    }
+}
+
+fn hms(seconds: f64) -> String {
+    let s = seconds.max(0.0).round() as u64;
+    match s {
+        s if s >= 3600 => format!("{}h{:02}m", s / 3600, (s % 3600) / 60),
+        s if s >= 60 => format!("{}m{:02}s", s / 60, s % 60),
+        s => format!("{s}s"),
+    }
+}
+
+fn sweep_cmd(
+    path: &Path,
+    out: Option<PathBuf>,
+    parallel: Option<usize>,
+    dry_run: bool,
+    quiet: bool,
+) -> Result<()> {
+    use fgrl_runtime::sweep::{self, SweepPlan, SweepSpec};
+    let spec = SweepSpec::load(path)?;
+    let dir = out
+        .or_else(|| spec.out.clone())
+        .unwrap_or_else(|| Path::new("runs/sweeps").join(&spec.name));
+    let plan = SweepPlan::prepare(spec, &dir)?;
+    let parallel = parallel.unwrap_or_else(|| plan.default_parallel());
+    if dry_run {
+        for c in &plan.index.cells {
+            println!(
+                "{:<40} {:<12} {:>6} generations {:>12} steps",
+                c.name,
+                format!("{:?}", c.status).to_lowercase(),
+                c.generations_done,
+                c.env_steps_done
+            );
+        }
+        println!(
+            "{} cells in {}, {parallel} at once with {} thread(s) each",
+            plan.index.cells.len(),
+            dir.display(),
+            plan.spec.threads
+        );
+        return Ok(());
+    }
+    eprintln!(
+        "fgrl sweep: {} cells in {}, {parallel} at once with {} thread(s) each",
+        plan.index.cells.len(),
+        dir.display(),
+        plan.spec.threads
+    );
+    let stop = install_ctrl_c()?;
+    let bar = if quiet {
+        ProgressBar::hidden()
+    } else {
+        let b = ProgressBar::new(1000);
+        b.set_style(
+            ProgressStyle::with_template("{spinner} sweep [{bar:30}] {elapsed_precise} {msg}")
+                .expect("valid template")
+                .progress_chars("=> "),
+        );
+        b.enable_steady_tick(std::time::Duration::from_millis(500));
+        b
+    };
+    let lines = bar.is_hidden();
+    let observe = |p: &sweep::SweepProgress| {
+        let eta = p.eta_seconds.map_or("?".to_string(), hms);
+        let failed = if p.failed > 0 {
+            format!(", {} failed", p.failed)
+        } else {
+            String::new()
+        };
+        let msg = format!(
+            "cells: {} done, {} running, {} left{failed} | ETA {eta}",
+            p.done, p.running, p.left
+        );
+        bar.set_position((p.fraction * 1000.0) as u64);
+        bar.set_message(msg.clone());
+        if let Some(e) = &p.event {
+            if lines {
+                eprintln!("{e} ({msg})");
+            } else {
+                bar.println(e);
+            }
+        }
+    };
+    let outcome = sweep::run(&plan, parallel, &stop, &observe)?;
+    bar.finish();
+    let d = dir.display();
+    if outcome.complete {
+        eprintln!("fgrl sweep: done; report with `fgrl report {d}`");
+        Ok(())
+    } else {
+        eprintln!("fgrl sweep: interrupted; run the same command again to continue");
+        std::process::exit(130);
     }
 }
 

@@ -18,6 +18,18 @@ use serde::{Deserialize, Serialize};
 
 use crate::train::StageTimes;
 
+/// Evaluations the "solved" criterion averages over.
+pub const SOLVED_WINDOW: usize = 20;
+/// Mean success over the window above which the task counts as solved.
+pub const SOLVED_THRESHOLD: f64 = 0.95;
+
+/// The paper's "solved the task": the running mean of the last
+/// [`SOLVED_WINDOW`] evaluation success rates above [`SOLVED_THRESHOLD`],
+/// once there are that many evaluations.
+pub fn solved(evaluations: usize, running_mean: f64) -> bool {
+    evaluations >= SOLVED_WINDOW && running_mean > SOLVED_THRESHOLD
+}
+
 /// The figures of one generation.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct GenerationRecord {
@@ -193,9 +205,136 @@ pub fn without_timing(text: &str) -> Vec<String> {
         .collect()
 }
 
+/// A `metrics.csv` read back: its header and its rows as numbers (an empty
+/// field, written for a figure the task does not have, reads as NaN). The
+/// one reader of the file for benches, reports and tests.
+#[derive(Clone, Debug, PartialEq)]
+pub struct MetricsTable {
+    /// Column names.
+    pub header: Vec<String>,
+    /// One row per generation, a value per column.
+    pub rows: Vec<Vec<f64>>,
+}
+
+/// Errors reading a `metrics.csv`.
+#[derive(Debug, thiserror::Error)]
+pub enum MetricsReadError {
+    /// The file could not be read.
+    #[error("cannot read {path}: {source}")]
+    Io {
+        /// The file.
+        path: String,
+        /// Why.
+        #[source]
+        source: std::io::Error,
+    },
+    /// A line is not a row of numbers under the header.
+    #[error("{path}: line {line}: {message}")]
+    Malformed {
+        /// The file.
+        path: String,
+        /// 1-based line number.
+        line: usize,
+        /// What is wrong.
+        message: String,
+    },
+}
+
+impl MetricsTable {
+    /// Reads a metrics file.
+    pub fn read(path: &Path) -> Result<Self, MetricsReadError> {
+        let text = std::fs::read_to_string(path).map_err(|source| MetricsReadError::Io {
+            path: path.display().to_string(),
+            source,
+        })?;
+        Self::parse(&text, &path.display().to_string())
+    }
+
+    /// Parses metrics text; `origin` names it in errors.
+    pub fn parse(text: &str, origin: &str) -> Result<Self, MetricsReadError> {
+        let mut lines = text.lines();
+        let header: Vec<String> = lines
+            .next()
+            .ok_or_else(|| MetricsReadError::Malformed {
+                path: origin.into(),
+                line: 1,
+                message: "empty file (no header)".into(),
+            })?
+            .split(',')
+            .map(str::to_string)
+            .collect();
+        let mut rows = Vec::new();
+        for (n, line) in lines.enumerate() {
+            if line.is_empty() {
+                continue;
+            }
+            let fields: Vec<&str> = line.split(',').collect();
+            if fields.len() != header.len() {
+                return Err(MetricsReadError::Malformed {
+                    path: origin.into(),
+                    line: n + 2,
+                    message: format!("{} fields under a header of {}", fields.len(), header.len()),
+                });
+            }
+            let row = fields
+                .iter()
+                .zip(&header)
+                .map(|(f, h)| {
+                    if f.is_empty() {
+                        Ok(f64::NAN)
+                    } else {
+                        f.parse::<f64>().map_err(|_| MetricsReadError::Malformed {
+                            path: origin.into(),
+                            line: n + 2,
+                            message: format!("column {h}: {f:?} is not a number"),
+                        })
+                    }
+                })
+                .collect::<Result<Vec<f64>, _>>()?;
+            rows.push(row);
+        }
+        Ok(MetricsTable { header, rows })
+    }
+
+    /// The values of a column, or None when the file has no such column.
+    pub fn column(&self, name: &str) -> Option<Vec<f64>> {
+        let i = self.header.iter().position(|h| h == name)?;
+        Some(self.rows.iter().map(|r| r[i]).collect())
+    }
+
+    /// Levels of the run (from its `eval_return_l*` columns).
+    pub fn levels(&self) -> usize {
+        self.header
+            .iter()
+            .filter(|h| h.starts_with("eval_return_l"))
+            .count()
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::without_timing;
+
+    #[test]
+    fn metrics_tables_read_numbers_and_empty_fields_as_nan() {
+        let t = super::MetricsTable::parse(
+            "generation,eval_return_l0,eval_return_l1,eval_success\n0,1.5,2,\n1,2.5,3,0.5\n",
+            "m.csv",
+        )
+        .unwrap();
+        assert_eq!(t.column("eval_return_l0").unwrap(), [1.5, 2.5]);
+        assert!(t.column("eval_success").unwrap()[0].is_nan());
+        assert_eq!(t.levels(), 2);
+        assert!(t.column("nope").is_none());
+        let e = super::MetricsTable::parse("a,b\n1\n", "m.csv")
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("m.csv: line 2"), "{e}");
+        let e = super::MetricsTable::parse("a,b\n1,x\n", "m.csv")
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("column b"), "{e}");
+    }
 
     #[test]
     fn timing_columns_are_dropped_from_every_line() {

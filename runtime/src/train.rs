@@ -424,6 +424,15 @@ impl Experiment {
         self.config
             .run
             .budget_reached(self.trainer.generation(), self.progress.env_steps)
+            || (self.config.run.stop_when_solved && self.is_solved())
+    }
+
+    /// The task counts as solved ([`crate::metrics::solved`]) at the last generation.
+    pub fn is_solved(&self) -> bool {
+        let s = &self.progress.eval_success;
+        let tail = &s[s.len().saturating_sub(crate::metrics::SOLVED_WINDOW)..];
+        let mean = tail.iter().map(|&v| v as f64).sum::<f64>() / tail.len().max(1) as f64;
+        crate::metrics::solved(s.len(), mean)
     }
 
     /// Runs one generation: ask, episodes, tell, evaluation, metrics, checkpoint.
