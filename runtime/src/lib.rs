@@ -26,6 +26,7 @@ pub mod ipc;
 pub mod launch;
 pub mod metrics;
 pub mod profile;
+pub mod report;
 pub mod roles;
 pub mod rollout;
 pub mod sim_client;

@@ -90,6 +90,12 @@ enum Command {
         #[arg(long)]
         quiet: bool,
     },
+    /// Write DIR/report/: learning curves (SVG, PNG), the paper-style table
+    /// (markdown, CSV) and index.html, for a run folder or a sweep folder.
+    Report {
+        /// Run folder or sweep folder.
+        dir: PathBuf,
+    },
     /// Start a run as separate trainer, policy and simulator processes over shared memory.
     Launch(fgrl_runtime::cli::LaunchArgs),
     /// A simulator process of a launched run.
@@ -196,6 +202,17 @@ fn run_command(command: Command) -> Result<()> {
             dry_run,
             quiet,
         } => sweep_cmd(&sweep, out, parallel, dry_run, quiet),
+        Command::Report { dir } => {
+            let out = fgrl_runtime::report::report(&dir)?;
+            print!("{}", out.table_markdown);
+            println!(
+                "report: {} ({} files; open {})",
+                out.dir.display(),
+                out.files.len(),
+                out.dir.join("index.html").display()
+            );
+            Ok(())
+        }
         Command::Profile { run_dir, trace } => {
             let (table, path) = fgrl_runtime::profile::profile_cmd(&run_dir, trace.as_deref())?;
             print!("{table}");

@@ -268,6 +268,9 @@ impl SweepSpec {
         } else {
             s.base.clone()
         };
+        // One spelling of the base (and so of the files it names) whatever
+        // the working directory: cells compare their resolved configs.
+        let base = std::fs::canonicalize(&base).unwrap_or(base);
         let mut axes = Vec::new();
         for (key, v) in flat(&file.axes) {
             let toml::Value::Array(values) = v else {

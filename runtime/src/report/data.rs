@@ -1,0 +1,353 @@
+//! What a report is made of: the runs of a run folder or a sweep folder,
+//! grouped by cell (the runs of a group differ only by seed), and the
+//! across-seed statistics of their curves.
+
+use std::path::{Path, PathBuf};
+
+use crate::config::{EnvConfig, RunConfig};
+use crate::metrics::{solved, MetricsTable, SOLVED_WINDOW};
+use crate::sweep::SweepIndex;
+use crate::train::{files, RunStatus};
+
+use super::ReportError;
+
+/// The task family of a run, which decides the report's figures and table.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub enum Task {
+    /// Graph clustering with β communities of N_β nodes.
+    Clustering {
+        /// Communities.
+        beta: usize,
+        /// Nodes per community.
+        n_beta: usize,
+    },
+    /// Modular MuJoCo (or an external simulator): returns only.
+    Locomotion {
+        /// Agent name (`walker_7_main`).
+        agent: String,
+    },
+}
+
+/// One run read back.
+#[derive(Clone, Debug)]
+pub struct RunData {
+    /// Folder name (the cell's name in a sweep).
+    pub name: String,
+    /// Group (cell without seed; the folder name for a lone run).
+    pub group: String,
+    /// Its folder.
+    pub dir: PathBuf,
+    /// Seed.
+    pub seed: u64,
+    /// The resolved config.
+    pub config: RunConfig,
+    /// Its metrics.
+    pub metrics: MetricsTable,
+    /// `run.json`'s status (`running`, `finished`, `interrupted`), if any.
+    pub status: Option<String>,
+}
+
+impl RunData {
+    /// Reads a run folder; `group` defaults to the folder name.
+    pub fn load(dir: &Path, group: Option<&str>) -> Result<Self, ReportError> {
+        let config_path = dir.join(files::CONFIG);
+        if !config_path.exists() {
+            return Err(ReportError::NotARun(dir.display().to_string()));
+        }
+        let config = RunConfig::load(&config_path, &[])?;
+        let metrics = MetricsTable::read(&dir.join(files::METRICS))?;
+        let status: Option<RunStatus> = std::fs::read(dir.join(files::STATUS))
+            .ok()
+            .and_then(|b| serde_json::from_slice(&b).ok());
+        let name = dir.file_name().map_or_else(
+            || dir.display().to_string(),
+            |n| n.to_string_lossy().into_owned(),
+        );
+        Ok(RunData {
+            group: group.map_or_else(|| name.clone(), str::to_string),
+            name,
+            dir: dir.to_path_buf(),
+            seed: config.run.seed,
+            status: status.map(|s| s.status),
+            config,
+            metrics,
+        })
+    }
+
+    /// The run's task.
+    pub fn task(&self) -> Task {
+        match &self.config.env {
+            EnvConfig::Clustering(c) => Task::Clustering {
+                beta: c.beta,
+                n_beta: c.n_beta,
+            },
+            #[cfg(feature = "mujoco")]
+            EnvConfig::Mujoco(m) => Task::Locomotion {
+                agent: m.agent.name().to_string(),
+            },
+            EnvConfig::External(e) => Task::Locomotion {
+                agent: e.name.clone(),
+            },
+        }
+    }
+
+    /// A column, or an empty vector when the file lacks it.
+    pub fn column(&self, name: &str) -> Vec<f64> {
+        self.metrics.column(name).unwrap_or_default()
+    }
+
+    /// The top level's evaluation return per generation.
+    pub fn top_return(&self) -> Vec<f64> {
+        let top = self.metrics.levels().saturating_sub(1);
+        self.column(&format!("eval_return_l{top}"))
+    }
+
+    /// The first generation at which the task counts as solved, if any.
+    pub fn solved_at(&self) -> Option<usize> {
+        self.column("success_running20")
+            .iter()
+            .enumerate()
+            .find(|(g, &r)| solved(g + 1, r))
+            .map(|(g, _)| g)
+    }
+
+    /// True when the run stopped because it was solved (`run.stop_when_solved`):
+    /// its curves then hold their last value for the rest of the group.
+    pub fn ended_solved(&self) -> bool {
+        self.config.run.stop_when_solved && {
+            let r = self.column("success_running20");
+            r.last().is_some_and(|&v| solved(r.len(), v))
+        }
+    }
+
+    /// Machine seconds: wall seconds of its generations × its threads.
+    pub fn machine_seconds(&self) -> f64 {
+        let threads = match self.config.run.threads {
+            0 => std::thread::available_parallelism().map_or(1, |n| n.get()),
+            t => t,
+        };
+        self.column("wall_seconds").iter().sum::<f64>() * threads as f64
+    }
+
+    /// Mean of the last [`SOLVED_WINDOW`] evaluation success rates.
+    pub fn final_success(&self) -> f64 {
+        let s = self.column("eval_success");
+        let tail = &s[s.len().saturating_sub(SOLVED_WINDOW)..];
+        if tail.is_empty() {
+            f64::NAN
+        } else {
+            tail.iter().sum::<f64>() / tail.len() as f64
+        }
+    }
+}
+
+/// The runs of one group (the seeds of one cell).
+#[derive(Clone, Debug)]
+pub struct Group {
+    /// Group name.
+    pub name: String,
+    /// Its runs, in sweep order.
+    pub runs: Vec<RunData>,
+}
+
+/// What a report covers.
+#[derive(Clone, Debug)]
+pub struct Study {
+    /// Title (the sweep's or the run's name).
+    pub title: String,
+    /// The folder reported on.
+    pub dir: PathBuf,
+    /// The paper table to compare with (`clustering`, `mujoco`), if any.
+    pub reference: Option<String>,
+    /// Groups, in sweep order.
+    pub groups: Vec<Group>,
+}
+
+impl Study {
+    /// Reads a sweep folder (with `index.json`) or a run folder. Cells of a
+    /// sweep without metrics yet are left out.
+    pub fn load(dir: &Path) -> Result<Self, ReportError> {
+        if dir.join(crate::sweep::sweep_files::INDEX_JSON).exists() {
+            let index = SweepIndex::load(dir)?;
+            let mut groups: Vec<Group> = Vec::new();
+            for c in &index.cells {
+                let run_dir = dir.join(&c.dir);
+                if !run_dir.join(files::METRICS).exists() {
+                    continue;
+                }
+                let run = RunData::load(&run_dir, Some(&c.group))?;
+                if run.metrics.rows.is_empty() {
+                    continue;
+                }
+                match groups.iter_mut().find(|g| g.name == c.group) {
+                    Some(g) => g.runs.push(run),
+                    None => groups.push(Group {
+                        name: c.group.clone(),
+                        runs: vec![run],
+                    }),
+                }
+            }
+            if groups.is_empty() {
+                return Err(ReportError::Empty(dir.display().to_string()));
+            }
+            Ok(Study {
+                title: index.name,
+                dir: dir.to_path_buf(),
+                reference: index.reference,
+                groups,
+            })
+        } else {
+            let run = RunData::load(dir, None)?;
+            if run.metrics.rows.is_empty() {
+                return Err(ReportError::Empty(dir.display().to_string()));
+            }
+            let reference = match run.task() {
+                Task::Clustering { .. } => Some("clustering".to_string()),
+                Task::Locomotion { .. } => Some("mujoco".to_string()),
+            };
+            Ok(Study {
+                title: run.name.clone(),
+                dir: dir.to_path_buf(),
+                reference,
+                groups: vec![Group {
+                    name: run.name.clone(),
+                    runs: vec![run],
+                }],
+            })
+        }
+    }
+
+    /// True when every run is a clustering run.
+    pub fn is_clustering(&self) -> bool {
+        self.groups
+            .iter()
+            .flat_map(|g| &g.runs)
+            .all(|r| matches!(r.task(), Task::Clustering { .. }))
+    }
+}
+
+/// Median, minimum and maximum across seeds at each point of a curve.
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct Band {
+    /// x of each point.
+    pub x: Vec<f64>,
+    /// Median across the seeds that have the point.
+    pub median: Vec<f64>,
+    /// Minimum across them.
+    pub min: Vec<f64>,
+    /// Maximum across them.
+    pub max: Vec<f64>,
+}
+
+fn stats(values: &mut [f64]) -> Option<(f64, f64, f64)> {
+    if values.is_empty() {
+        return None;
+    }
+    values.sort_by(f64::total_cmp);
+    let n = values.len();
+    let med = if n % 2 == 1 {
+        values[n / 2]
+    } else {
+        0.5 * (values[n / 2 - 1] + values[n / 2])
+    };
+    Some((med, values[0], values[n - 1]))
+}
+
+/// The across-seed band of `column` per generation. A run that ended
+/// solved holds its last value to the group's longest run; other runs count
+/// only where they have a row. Generations where no run has a finite value
+/// are left out.
+pub fn band_by_generation(runs: &[RunData], column: &dyn Fn(&RunData) -> Vec<f64>) -> Band {
+    let curves: Vec<(Vec<f64>, bool)> =
+        runs.iter().map(|r| (column(r), r.ended_solved())).collect();
+    let len = curves.iter().map(|(c, _)| c.len()).max().unwrap_or(0);
+    let mut band = Band::default();
+    for g in 0..len {
+        let mut v: Vec<f64> = curves
+            .iter()
+            .filter_map(|(c, hold)| match c.get(g) {
+                Some(&y) => Some(y),
+                None if *hold => c.last().copied(),
+                None => None,
+            })
+            .filter(|y| y.is_finite())
+            .collect();
+        if let Some((m, lo, hi)) = stats(&mut v) {
+            band.x.push(g as f64);
+            band.median.push(m);
+            band.min.push(lo);
+            band.max.push(hi);
+        }
+    }
+    band
+}
+
+/// The across-seed band of `column` against environment steps, on `points`
+/// evenly spaced step counts up to the longest run: each run contributes
+/// its value at the last generation ending at or before the point.
+pub fn band_by_steps(
+    runs: &[RunData],
+    column: &dyn Fn(&RunData) -> Vec<f64>,
+    points: usize,
+) -> Band {
+    let curves: Vec<(Vec<f64>, Vec<f64>, bool)> = runs
+        .iter()
+        .map(|r| (r.column("total_env_steps"), column(r), r.ended_solved()))
+        .collect();
+    let end = curves
+        .iter()
+        .filter_map(|(s, _, _)| s.last().copied())
+        .fold(0.0, f64::max);
+    let start = curves
+        .iter()
+        .filter_map(|(s, _, _)| s.first().copied())
+        .fold(f64::INFINITY, f64::min);
+    let mut band = Band::default();
+    if !(end > 0.0) || points == 0 {
+        return band;
+    }
+    for p in 0..points {
+        let x = start + (end - start) * p as f64 / (points.max(2) - 1) as f64;
+        let mut v: Vec<f64> = curves
+            .iter()
+            .filter_map(|(steps, ys, hold)| {
+                let last = *steps.last()?;
+                if x > last && !*hold {
+                    return None;
+                }
+                let i = steps.partition_point(|&s| s <= x);
+                (i > 0).then(|| ys[i - 1])
+            })
+            .filter(|y| y.is_finite())
+            .collect();
+        if let Some((m, lo, hi)) = stats(&mut v) {
+            band.x.push(x);
+            band.median.push(m);
+            band.min.push(lo);
+            band.max.push(hi);
+        }
+    }
+    band
+}
+
+/// Running mean over the last `window` values (fewer at the start); NaN
+/// values are skipped. `window` 1 returns the curve as it is.
+pub fn running_mean(values: &[f64], window: usize) -> Vec<f64> {
+    (0..values.len())
+        .map(|i| {
+            let w = &values[(i + 1).saturating_sub(window.max(1))..=i];
+            let finite: Vec<f64> = w.iter().copied().filter(|v| v.is_finite()).collect();
+            if finite.is_empty() {
+                f64::NAN
+            } else {
+                finite.iter().sum::<f64>() / finite.len() as f64
+            }
+        })
+        .collect()
+}
+
+/// Median of the finite values (NaN when none).
+pub fn median(values: &[f64]) -> f64 {
+    let mut v: Vec<f64> = values.iter().copied().filter(|x| x.is_finite()).collect();
+    stats(&mut v).map_or(f64::NAN, |s| s.0)
+}

@@ -1,0 +1,441 @@
+//! The paper-style tables: clustering as `tab:clustering` reads (the
+//! minimum and maximum of the across-seed median NMI curve) with success,
+//! and locomotion returns; the paper's values beside ours where known.
+
+use fgrl_policy::ModelKind;
+
+use super::data::{band_by_generation, median, running_mean, Group, RunData, Task};
+
+/// Generations the locomotion table's "final return" averages over: one
+/// evaluation of the means is a handful of episodes, too noisy alone.
+pub const FINAL_WINDOW: usize = 10;
+
+/// The paper's `tab:clustering`, typed from its source (see results/paper/).
+const PAPER_CLUSTERING: &str = include_str!("../../../results/paper/clustering.csv");
+/// The paper's MuJoCo normalisers (maximum returns obtained).
+const PAPER_MUJOCO: &str = include_str!("../../../results/paper/mujoco.csv");
+
+/// The paper's row name for a run's model: `FGNN`, `FDS (one-step goals)`.
+pub fn paper_model(run: &RunData) -> String {
+    let m = &run.config.model;
+    let name = match m.kind {
+        ModelKind::Fgnn => "FGNN",
+        ModelKind::Fds => "FDS",
+        ModelKind::Gnn => "GNN",
+        ModelKind::Ds => "DS",
+        ModelKind::Mlp => "MLP",
+    };
+    // Clustering holds goals for `goal_periods` steps; unset means every step.
+    let one_step = m.kind.is_feudal()
+        && matches!(run.task(), Task::Clustering { .. })
+        && m.goal_periods
+            .as_ref()
+            .is_none_or(|p| p.iter().all(|&x| x <= 1));
+    if one_step {
+        format!("{name} (one-step goals)")
+    } else {
+        name.to_string()
+    }
+}
+
+/// The paper's (min, max) NMI for a model and (β, N_β), if it has one.
+pub fn paper_clustering(model: &str, beta: usize, n_beta: usize) -> Option<(f64, f64)> {
+    PAPER_CLUSTERING.lines().skip(1).find_map(|l| {
+        let f: Vec<&str> = l.split(',').collect();
+        (f.len() == 5 && f[0] == model && f[1] == beta.to_string() && f[2] == n_beta.to_string())
+            .then(|| Some((f[3].parse().ok()?, f[4].parse().ok()?)))
+            .flatten()
+    })
+}
+
+/// The paper's maximum return for an agent (its curves' normaliser).
+pub fn paper_max_return(agent: &str) -> Option<f64> {
+    PAPER_MUJOCO.lines().skip(1).find_map(|l| {
+        let (a, v) = l.split_once(',')?;
+        (a == agent).then(|| v.trim().parse().ok()).flatten()
+    })
+}
+
+/// One row of the clustering table.
+#[derive(Clone, Debug, PartialEq)]
+pub struct ClusteringRow {
+    /// Group name.
+    pub group: String,
+    /// Paper row name.
+    pub model: String,
+    /// Communities.
+    pub beta: usize,
+    /// Nodes per community.
+    pub n_beta: usize,
+    /// Seeds.
+    pub seeds: usize,
+    /// Seeds that solved the task.
+    pub solved: usize,
+    /// Median generation at which the solved seeds solved it.
+    pub solved_at_median: f64,
+    /// Mean over seeds of the last 20 evaluations' success.
+    pub final_success: f64,
+    /// Median over seeds of the last evaluation's median NMI.
+    pub final_nmi_median: f64,
+    /// Minimum of the across-seed median NMI curve.
+    pub nmi_min: f64,
+    /// Maximum of it.
+    pub nmi_max: f64,
+    /// The paper's (min, max).
+    pub paper: Option<(f64, f64)>,
+    /// Most generations any seed ran.
+    pub generations: usize,
+    /// Median environment steps per seed.
+    pub env_steps: f64,
+    /// Machine hours of all seeds.
+    pub machine_hours: f64,
+}
+
+/// One row of the locomotion table.
+#[derive(Clone, Debug, PartialEq)]
+pub struct LocomotionRow {
+    /// Group name.
+    pub group: String,
+    /// Agent.
+    pub agent: String,
+    /// Paper model name.
+    pub model: String,
+    /// Seeds.
+    pub seeds: usize,
+    /// Median over seeds of the mean evaluation return of the last
+    /// [`FINAL_WINDOW`] generations.
+    pub final_median: f64,
+    /// The best seed's figure of the same.
+    pub final_max: f64,
+    /// Median over seeds of each seed's best evaluation return.
+    pub best_median: f64,
+    /// The best evaluation return of any seed.
+    pub best_max: f64,
+    /// The paper's maximum return for the agent.
+    pub paper_max: Option<f64>,
+    /// Median environment steps per seed.
+    pub env_steps: f64,
+    /// Machine hours of all seeds.
+    pub machine_hours: f64,
+}
+
+fn common(group: &Group) -> (usize, f64, f64) {
+    let generations = group
+        .runs
+        .iter()
+        .map(|r| r.metrics.rows.len())
+        .max()
+        .unwrap_or(0);
+    let steps: Vec<f64> = group
+        .runs
+        .iter()
+        .map(|r| r.column("total_env_steps").last().copied().unwrap_or(0.0))
+        .collect();
+    let hours = group.runs.iter().map(RunData::machine_seconds).sum::<f64>() / 3600.0;
+    (generations, median(&steps), hours)
+}
+
+/// The clustering row of a group (None when its runs are not clustering).
+pub fn clustering_row(group: &Group) -> Option<ClusteringRow> {
+    let first = group.runs.first()?;
+    let Task::Clustering { beta, n_beta } = first.task() else {
+        return None;
+    };
+    let model = paper_model(first);
+    let nmi = band_by_generation(&group.runs, &|r| r.column("eval_nmi_median"));
+    let solved_at: Vec<f64> = group
+        .runs
+        .iter()
+        .filter_map(|r| r.solved_at())
+        .map(|g| g as f64)
+        .collect();
+    let finals: Vec<f64> = group
+        .runs
+        .iter()
+        .map(|r| {
+            r.column("eval_nmi_median")
+                .last()
+                .copied()
+                .unwrap_or(f64::NAN)
+        })
+        .collect();
+    let (generations, env_steps, machine_hours) = common(group);
+    let fold = |init: f64, f: fn(f64, f64) -> f64| nmi.median.iter().copied().fold(init, f);
+    Some(ClusteringRow {
+        group: group.name.clone(),
+        paper: paper_clustering(&model, beta, n_beta),
+        model,
+        beta,
+        n_beta,
+        seeds: group.runs.len(),
+        solved: solved_at.len(),
+        solved_at_median: median(&solved_at),
+        final_success: group.runs.iter().map(RunData::final_success).sum::<f64>()
+            / group.runs.len() as f64,
+        final_nmi_median: median(&finals),
+        nmi_min: if nmi.median.is_empty() {
+            f64::NAN
+        } else {
+            fold(f64::INFINITY, f64::min)
+        },
+        nmi_max: if nmi.median.is_empty() {
+            f64::NAN
+        } else {
+            fold(f64::NEG_INFINITY, f64::max)
+        },
+        generations,
+        env_steps,
+        machine_hours,
+    })
+}
+
+/// The locomotion row of a group.
+pub fn locomotion_row(group: &Group) -> Option<LocomotionRow> {
+    let first = group.runs.first()?;
+    let Task::Locomotion { agent } = first.task() else {
+        return None;
+    };
+    let last: Vec<f64> = group
+        .runs
+        .iter()
+        .map(|r| {
+            running_mean(&r.top_return(), FINAL_WINDOW)
+                .last()
+                .copied()
+                .unwrap_or(f64::NAN)
+        })
+        .collect();
+    let best: Vec<f64> = group
+        .runs
+        .iter()
+        .map(|r| {
+            r.top_return()
+                .into_iter()
+                .filter(|v| v.is_finite())
+                .fold(f64::NAN, f64::max)
+        })
+        .collect();
+    let (_, env_steps, machine_hours) = common(group);
+    let max = |v: &[f64]| {
+        v.iter()
+            .copied()
+            .filter(|x| x.is_finite())
+            .fold(f64::NAN, f64::max)
+    };
+    Some(LocomotionRow {
+        group: group.name.clone(),
+        paper_max: paper_max_return(&agent),
+        model: paper_model(first),
+        agent,
+        seeds: group.runs.len(),
+        final_median: median(&last),
+        final_max: max(&last),
+        best_median: median(&best),
+        best_max: max(&best),
+        env_steps,
+        machine_hours,
+    })
+}
+
+fn f2(x: f64) -> String {
+    if x.is_finite() {
+        format!("{x:.2}")
+    } else {
+        "–".into()
+    }
+}
+
+fn f0(x: f64) -> String {
+    if x.is_finite() {
+        format!("{x:.0}")
+    } else {
+        "–".into()
+    }
+}
+
+fn steps(x: f64) -> String {
+    if !x.is_finite() {
+        "–".into()
+    } else if x >= 1e6 {
+        format!("{:.2}M", x / 1e6)
+    } else if x >= 1e3 {
+        format!("{:.0}k", x / 1e3)
+    } else {
+        format!("{x:.0}")
+    }
+}
+
+/// Header and cells of the clustering table (for markdown, CSV and HTML).
+pub fn clustering_cells(rows: &[ClusteringRow]) -> (Vec<&'static str>, Vec<Vec<String>>) {
+    let header = vec![
+        "cell",
+        "model",
+        "β",
+        "N_β",
+        "solved",
+        "solved at (median gen)",
+        "final success",
+        "final NMI (median)",
+        "NMI (min, max)",
+        "paper NMI (min, max)",
+        "generations",
+        "env steps",
+        "machine h",
+    ];
+    let cells = rows
+        .iter()
+        .map(|r| {
+            vec![
+                r.group.clone(),
+                r.model.clone(),
+                r.beta.to_string(),
+                r.n_beta.to_string(),
+                format!("{}/{}", r.solved, r.seeds),
+                f0(r.solved_at_median),
+                format!("{:.0}%", 100.0 * r.final_success),
+                f2(r.final_nmi_median),
+                format!("({}, {})", f2(r.nmi_min), f2(r.nmi_max)),
+                r.paper
+                    .map_or("–".into(), |(a, b)| format!("({}, {})", f2(a), f2(b))),
+                r.generations.to_string(),
+                steps(r.env_steps),
+                format!("{:.2}", r.machine_hours),
+            ]
+        })
+        .collect();
+    (header, cells)
+}
+
+/// Header and cells of the locomotion table.
+pub fn locomotion_cells(rows: &[LocomotionRow]) -> (Vec<&'static str>, Vec<Vec<String>>) {
+    let header = vec![
+        "cell",
+        "agent",
+        "model",
+        "seeds",
+        "final return, last 10 gens (median)",
+        "final return, last 10 gens (best seed)",
+        "best evaluation (median)",
+        "best evaluation (any seed)",
+        "paper max",
+        "best / paper",
+        "env steps",
+        "machine h",
+    ];
+    let cells = rows
+        .iter()
+        .map(|r| {
+            vec![
+                r.group.clone(),
+                r.agent.clone(),
+                r.model.clone(),
+                r.seeds.to_string(),
+                f0(r.final_median),
+                f0(r.final_max),
+                f0(r.best_median),
+                f0(r.best_max),
+                r.paper_max.map_or("–".into(), f0),
+                r.paper_max.map_or("–".into(), |p| f2(r.best_max / p)),
+                steps(r.env_steps),
+                format!("{:.2}", r.machine_hours),
+            ]
+        })
+        .collect();
+    (header, cells)
+}
+
+/// A markdown table.
+pub fn markdown(header: &[&str], cells: &[Vec<String>]) -> String {
+    let mut s = format!("| {} |\n", header.join(" | "));
+    s += &format!("|{}\n", "---|".repeat(header.len()));
+    for row in cells {
+        s += &format!("| {} |\n", row.join(" | "));
+    }
+    s
+}
+
+/// The same table as CSV (machine-readable: plain numbers, no formatting).
+pub fn clustering_csv(rows: &[ClusteringRow]) -> String {
+    let mut s = String::from(
+        "cell,model,beta,n_beta,seeds,solved,solved_at_median,final_success,final_nmi_median,nmi_min,nmi_max,paper_nmi_min,paper_nmi_max,generations,env_steps,machine_hours\n",
+    );
+    let n = |x: f64| {
+        if x.is_finite() {
+            format!("{x}")
+        } else {
+            String::new()
+        }
+    };
+    for r in rows {
+        s += &format!(
+            "{},\"{}\",{},{},{},{},{},{},{},{},{},{},{},{},{},{}\n",
+            r.group,
+            r.model,
+            r.beta,
+            r.n_beta,
+            r.seeds,
+            r.solved,
+            n(r.solved_at_median),
+            n(r.final_success),
+            n(r.final_nmi_median),
+            n(r.nmi_min),
+            n(r.nmi_max),
+            r.paper.map_or(String::new(), |p| n(p.0)),
+            r.paper.map_or(String::new(), |p| n(p.1)),
+            r.generations,
+            n(r.env_steps),
+            n(r.machine_hours),
+        );
+    }
+    s
+}
+
+/// The locomotion table as CSV.
+pub fn locomotion_csv(rows: &[LocomotionRow]) -> String {
+    let mut s = String::from(
+        "cell,agent,model,seeds,final_median,final_max,best_median,best_max,paper_max,env_steps,machine_hours\n",
+    );
+    let n = |x: f64| {
+        if x.is_finite() {
+            format!("{x}")
+        } else {
+            String::new()
+        }
+    };
+    for r in rows {
+        s += &format!(
+            "{},{},\"{}\",{},{},{},{},{},{},{},{}\n",
+            r.group,
+            r.agent,
+            r.model,
+            r.seeds,
+            n(r.final_median),
+            n(r.final_max),
+            n(r.best_median),
+            n(r.best_max),
+            r.paper_max.map_or(String::new(), n),
+            n(r.env_steps),
+            n(r.machine_hours),
+        );
+    }
+    s
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_paper_tables_are_read() {
+        assert_eq!(paper_clustering("FGNN", 6, 40), Some((0.84, 0.94)));
+        assert_eq!(
+            paper_clustering("FDS (one-step goals)", 2, 40),
+            Some((0.004, 0.013))
+        );
+        assert_eq!(paper_clustering("MLP", 2, 10), None);
+        assert_eq!(paper_max_return("walker_7_main"), Some(2817.0));
+        assert_eq!(paper_max_return("hopper_3"), None);
+        // Every line of the file parses.
+        assert_eq!(PAPER_CLUSTERING.lines().skip(1).count(), 36);
+    }
+}
