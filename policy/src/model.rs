@@ -83,6 +83,14 @@ pub struct ModelConfig {
     /// How goals from several supervisors are combined.
     #[serde(default = "default_goal_aggregation")]
     pub goal_aggregation: Aggregation,
+    /// How a node's messages from its same-level neighbours are combined
+    /// (the paper: sum). With a mean, a node's representation does not grow
+    /// with its degree (e.g. with β in the complete graph of sub-managers).
+    #[serde(
+        default = "default_message_aggregation",
+        skip_serializing_if = "is_sum"
+    )]
+    pub message_aggregation: Aggregation,
     /// Final activation of `psi`.
     #[serde(default = "default_goal_activation")]
     pub goal_activation: GoalActivation,
@@ -109,6 +117,12 @@ fn default_child_aggregation() -> Aggregation {
 }
 fn default_goal_aggregation() -> Aggregation {
     Aggregation::Sum
+}
+fn default_message_aggregation() -> Aggregation {
+    Aggregation::Sum
+}
+fn is_sum(a: &Aggregation) -> bool {
+    *a == Aggregation::Sum
 }
 fn default_goal_activation() -> GoalActivation {
     GoalActivation::Softmax
@@ -703,6 +717,20 @@ impl Policy {
                 &adj.neighbours,
                 &mut st.msg_sum[..n * hid],
             );
+            let mean = self.config.message_aggregation == Aggregation::Mean;
+            if mean {
+                // The second layer is linear: the mean of its outputs is
+                // its output of the mean hidden sum.
+                for (row, &d) in st.msg_sum[..n * hid]
+                    .chunks_exact_mut(hid)
+                    .zip(&st.degree[..n])
+                {
+                    if d > 0.0 {
+                        let inv = 1.0 / d;
+                        row.iter_mut().for_each(|x| *x *= inv);
+                    }
+                }
+            }
             let h = &mut st.hf[l];
             phi.second
                 .forward_block_rows(p, 0, &st.msg_sum[..n * hid], h, n, false);
@@ -712,8 +740,9 @@ impl Policy {
                     dst.fill(0.0);
                     continue;
                 }
+                let scale = if mean { 1.0 } else { d };
                 for (x, b) in dst.iter_mut().zip(b2) {
-                    *x += d * b;
+                    *x += scale * b;
                 }
             }
         }
@@ -919,6 +948,7 @@ mod tests {
             goal_activation: GoalActivation::Softmax,
             upper_goal_dim: None,
             goal_periods: None,
+            message_aggregation: Aggregation::Sum,
         };
         let policy = Policy::new(&cfg, &spec, None).unwrap();
         let p: Vec<f32> = (0..policy.param_counts()[0])

@@ -87,6 +87,7 @@ fn config(kind: ModelKind) -> ModelConfig {
         goal_aggregation: Aggregation::Sum,
         goal_activation: GoalActivation::Softmax,
         upper_goal_dim: None,
+        message_aggregation: Aggregation::Sum,
         goal_periods: Some(vec![5, 10]),
     }
 }

@@ -46,6 +46,9 @@ pub struct RunSection {
     /// the mean success of the last 20 evaluations above 95 %).
     #[serde(default, skip_serializing_if = "is_false")]
     pub stop_when_solved: bool,
+    /// Also write TensorBoard event files (`RUN_DIR/tensorboard/`).
+    #[serde(default, skip_serializing_if = "is_false")]
+    pub tensorboard: bool,
     /// Training episodes per candidate (their returns are averaged).
     #[serde(default = "one")]
     pub episodes_per_candidate: usize,

@@ -31,5 +31,6 @@ pub mod roles;
 pub mod rollout;
 pub mod sim_client;
 pub mod sweep;
+pub mod tensorboard;
 pub mod train;
 pub mod trajectory;

@@ -148,6 +148,8 @@ pub struct Experiment {
     /// Generations whose metrics row is written (the trainer may be one
     /// further: told, its evaluation unfinished, when a batch is interrupted).
     recorded: u64,
+    /// TensorBoard events (`run.tensorboard`).
+    events: Option<crate::tensorboard::EventWriter>,
 }
 
 /// Training episodes of a generation that ran ahead, in one batch with the
@@ -288,7 +290,7 @@ impl Experiment {
         let metrics = MetricsCsv::create(&run_dir.join(files::METRICS), policy.num_levels())
             .map_err(|e| run_dir_err(&run_dir.join(files::METRICS), e))?;
         let pool = thread_pool(config.run.threads)?;
-        let exp = Experiment {
+        let mut exp = Experiment {
             checkpointer: FileCheckpointer::new(run_dir.join(files::CHECKPOINT)),
             run_dir: run_dir.to_path_buf(),
             config,
@@ -301,7 +303,14 @@ impl Experiment {
             runner: None,
             prefetched: None,
             recorded: 0,
+            events: None,
         };
+        if exp.config.run.tensorboard {
+            exp.events = Some(
+                crate::tensorboard::EventWriter::start(run_dir, None)
+                    .map_err(|e| run_dir_err(run_dir, e))?,
+            );
+        }
         exp.save_checkpoint()?;
         exp.write_status("running")?;
         Ok(exp)
@@ -342,7 +351,7 @@ impl Experiment {
         )
         .map_err(|e| run_dir_err(&run_dir.join(files::METRICS), e))?;
         let pool = thread_pool(config.run.threads)?;
-        let exp = Experiment {
+        let mut exp = Experiment {
             checkpointer,
             run_dir: run_dir.to_path_buf(),
             config,
@@ -355,7 +364,18 @@ impl Experiment {
             runner: None,
             prefetched: None,
             recorded: ck.generation,
+            events: None,
         };
+        if exp.config.run.tensorboard {
+            // Rewritten from the rows kept: redone generations appear once.
+            let path = run_dir.join(files::METRICS);
+            let rows =
+                crate::metrics::MetricsTable::read(&path).map_err(|e| run_dir_err(&path, e))?;
+            exp.events = Some(
+                crate::tensorboard::EventWriter::start(run_dir, Some(&rows))
+                    .map_err(|e| run_dir_err(run_dir, e))?,
+            );
+        }
         exp.write_status("running")?;
         Ok(exp)
     }
@@ -615,6 +635,9 @@ impl Experiment {
         self.metrics
             .append(&rec)
             .map_err(|e| run_dir_err(&self.run_dir.join(files::METRICS), e))?;
+        if let Some(ev) = &mut self.events {
+            ev.append(&rec).map_err(|e| run_dir_err(&self.run_dir, e))?;
+        }
         self.recorded = generation.index + 1;
         if self
             .trainer

@@ -194,3 +194,66 @@ fn step_budget_stops_after_the_first_generation_that_reaches_it() {
     assert!(exp.run(&AtomicBool::new(false), |_| {}).unwrap());
     assert_eq!(exp.generation(), 2);
 }
+
+/// `run.tensorboard`: the event file read back holds every generation's
+/// figures as `metrics.csv` has them, once each, also after a resume that
+/// redoes the generations written after the last checkpoint.
+#[test]
+fn tensorboard_events_read_back_equal_the_metrics() {
+    use fgrl_runtime::metrics::MetricsTable;
+    use fgrl_runtime::tensorboard::{event_file, read_events};
+    let dir = tempfile::tempdir().unwrap();
+    let mut o = SMALL.to_vec();
+    o.extend(["run.tensorboard=true", "run.checkpoint_every=4"]);
+    let mut exp = Experiment::create(
+        common::config("configs/clustering/fgnn.toml", &o),
+        dir.path(),
+    )
+    .unwrap();
+    // A crash after 6 generations: the last checkpoint is after generation
+    // 4, so the resumed run redoes generations 4 and 5 (their events too).
+    for _ in 0..6 {
+        exp.step_generation().unwrap();
+    }
+    drop(exp);
+    let before = read_events(&event_file(dir.path()).unwrap()).unwrap();
+    assert_eq!(before.iter().filter(|e| e.summary.is_some()).count(), 6);
+    let mut exp = Experiment::resume(dir.path(), None).unwrap();
+    assert_eq!(exp.generation(), 4);
+    assert!(exp.run(&AtomicBool::new(false), |_| {}).unwrap());
+    drop(exp);
+
+    let table = MetricsTable::read(&dir.path().join(files::METRICS)).unwrap();
+    let events = read_events(&event_file(dir.path()).unwrap()).unwrap();
+    assert_eq!(events[0].file_version.as_deref(), Some("brain.Event:2"));
+    let scalars: Vec<_> = events.iter().filter(|e| e.summary.is_some()).collect();
+    assert_eq!(scalars.len(), table.rows.len(), "one event per generation");
+    let pairs = [
+        ("eval/return_l2", "eval_return_l2"),
+        ("train/fitness_mean_l0", "train_fitness_mean_l0"),
+        ("train/fitness_max_l1", "train_fitness_max_l1"),
+        ("optimizer/sigma_l2", "sigma_l2"),
+        ("eval/success", "eval_success"),
+        ("eval/nmi_median", "eval_nmi_median"),
+        ("time/generation_seconds", "wall_seconds"),
+        ("env/total_steps", "total_env_steps"),
+    ];
+    for (g, e) in scalars.iter().enumerate() {
+        assert_eq!(e.step, g as i64);
+        let values = &e.summary.as_ref().unwrap().value;
+        for (tag, col) in pairs {
+            let want = table.column(col).unwrap()[g];
+            let got = values
+                .iter()
+                .find(|v| v.tag == tag)
+                .and_then(|v| v.simple_value)
+                .unwrap_or_else(|| panic!("generation {g}: no {tag}"));
+            // metrics.csv keeps 6 decimals; events keep an f32.
+            let tol = 1e-6 * want.abs().max(1.0) + 1e-6;
+            assert!(
+                (got as f64 - want).abs() <= tol,
+                "generation {g} {tag}: {got} vs {want}"
+            );
+        }
+    }
+}

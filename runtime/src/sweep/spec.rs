@@ -37,13 +37,12 @@ use crate::config::RunConfig;
 #[derive(Debug, thiserror::Error)]
 pub enum SpecError {
     /// The file could not be read.
-    #[error("cannot read sweep file {path}: {source}")]
+    #[error("cannot read sweep file {path}: {cause}")]
     Io {
         /// The file.
         path: String,
-        /// Why.
-        #[source]
-        source: std::io::Error,
+        /// Why (in the message, not a separate cause: said once).
+        cause: std::io::Error,
     },
     /// The file is not a valid sweep.
     #[error("sweep file {path}: {message}")]
@@ -54,15 +53,14 @@ pub enum SpecError {
         message: String,
     },
     /// A cell's config does not load.
-    #[error("sweep file {path}: cell {cell}: {source}")]
+    #[error("sweep file {path}: cell {cell}: {cause}")]
     Cell {
         /// The sweep file.
         path: String,
         /// The cell.
         cell: String,
         /// The config error (names the base file and the key).
-        #[source]
-        source: crate::config::ConfigError,
+        cause: crate::config::ConfigError,
     },
 }
 
@@ -228,9 +226,9 @@ fn sanitize(s: &str) -> String {
 impl SweepSpec {
     /// Reads and checks a sweep file.
     pub fn load(path: &Path) -> Result<Self, SpecError> {
-        let text = std::fs::read_to_string(path).map_err(|source| SpecError::Io {
+        let text = std::fs::read_to_string(path).map_err(|cause| SpecError::Io {
             path: path.display().to_string(),
-            source,
+            cause,
         })?;
         Self::from_toml_str(&text, path)
     }
@@ -430,10 +428,10 @@ impl SweepSpec {
 
     /// A cell's resolved config: the base config with the cell's overrides.
     pub fn resolve(&self, cell: &CellSpec) -> Result<RunConfig, SpecError> {
-        RunConfig::load(&self.base, &cell.overrides).map_err(|source| SpecError::Cell {
+        RunConfig::load(&self.base, &cell.overrides).map_err(|cause| SpecError::Cell {
             path: self.path.display().to_string(),
             cell: cell.name.clone(),
-            source,
+            cause,
         })
     }
 }
