@@ -26,6 +26,8 @@ pub mod ipc;
 pub mod launch;
 pub mod metrics;
 pub mod profile;
+#[cfg(feature = "mujoco")]
+pub mod render;
 pub mod report;
 pub mod roles;
 pub mod rollout;

@@ -96,6 +96,22 @@ enum Command {
         /// Run folder or sweep folder.
         dir: PathBuf,
     },
+    /// Turn a MuJoCo trajectory (`fgrl eval RUN --trajectory FILE`) into a
+    /// self-contained HTML page to watch and a filmstrip PNG.
+    #[cfg(feature = "mujoco")]
+    Render {
+        /// Trajectory file (JSON lines).
+        trajectory: PathBuf,
+        /// Output folder (default: beside the trajectory).
+        #[arg(long)]
+        out: Option<PathBuf>,
+        /// Model file (default: the one of the run's env config).
+        #[arg(long)]
+        model: Option<PathBuf>,
+        /// Frames in the filmstrip.
+        #[arg(long, default_value_t = 8)]
+        frames: usize,
+    },
     /// Start a run as separate trainer, policy and simulator processes over shared memory.
     Launch(fgrl_runtime::cli::LaunchArgs),
     /// A simulator process of a launched run.
@@ -210,6 +226,28 @@ fn run_command(command: Command) -> Result<()> {
                 out.dir.display(),
                 out.files.len(),
                 out.dir.join("index.html").display()
+            );
+            Ok(())
+        }
+        #[cfg(feature = "mujoco")]
+        Command::Render {
+            trajectory,
+            out,
+            model,
+            frames,
+        } => {
+            let r = fgrl_runtime::render::render(
+                &trajectory,
+                out.as_deref(),
+                model.as_deref(),
+                frames,
+            )?;
+            println!(
+                "rendered {} frames (the torso moved {:.2} m): {} and {}",
+                r.frames,
+                r.distance,
+                r.html.display(),
+                r.filmstrip.display()
             );
             Ok(())
         }

@@ -870,3 +870,62 @@ fn throughput_raw_physics_vs_env() {
         );
     }
 }
+
+/// The renderer's poses come from MuJoCo's kinematics: for a bent, shifted
+/// `qpos`, every body origin equals the `xpos` of a full `mj_forward` of the
+/// environment, and every geom sits on its body.
+#[test]
+fn kinematics_poses_equal_mujoco_forward() {
+    use fgrl_sim::mujoco::kinematics::{GeomShape, Kinematics};
+    for agent in [
+        Agent::Walker7,
+        Agent::Humanoid2d9,
+        Agent::Cheetah7,
+        Agent::Hopper5,
+    ] {
+        let mut e = env(agent);
+        let cfg = MujocoConfig::new(agent);
+        let mut k = Kinematics::from_file(&cfg.resolve_model_file().unwrap()).unwrap();
+        assert_eq!(k.nq(), e.qpos().len());
+        let mut rng = ChaCha8Rng::seed_from_u64(7);
+        let qpos: Vec<f64> = (0..k.nq())
+            .map(|i| match i {
+                0 => 3.25,
+                1 => 0.4,
+                _ => rng.random_range(-0.6..0.6),
+            })
+            .collect();
+        let qvel = vec![0.0; e.qvel().len()];
+        e.set_state(&qpos, &qvel);
+        let pose = k.pose(&qpos);
+        let xpos = e.data().xpos();
+        assert_eq!(pose.body_pos.len(), xpos.len());
+        for (b, (p, q)) in pose.body_pos.iter().zip(xpos).enumerate() {
+            for c in 0..3 {
+                assert!(
+                    (p[c] - q[c]).abs() < 1e-12,
+                    "{agent:?} body {b}: {p:?} vs {q:?}"
+                );
+            }
+        }
+        // The torso moved with qpos[0]: the pose is not the default one.
+        assert!(
+            (pose.body_pos[1][0] - 3.25).abs() < 0.5,
+            "{:?}",
+            pose.body_pos[1]
+        );
+        let geom_xpos = e.data().geom_xpos();
+        for (g, (p, q)) in pose.geom_pos.iter().zip(geom_xpos).enumerate() {
+            assert!(
+                (0..3).all(|c| (p[c] - q[c]).abs() < 1e-12),
+                "{agent:?} geom {g}"
+            );
+        }
+        assert!(k
+            .geoms()
+            .iter()
+            .any(|g| matches!(g.shape, GeomShape::Plane)));
+        assert!(k.geoms().iter().filter(|g| g.body > 0).count() >= k.body_names().len() - 1);
+        assert_eq!(k.body_names()[1], "torso");
+    }
+}

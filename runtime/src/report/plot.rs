@@ -13,7 +13,8 @@ use super::ReportError;
 /// The font every label is drawn with (embedded: no system fonts needed).
 const FONT: &str = "sans-serif";
 
-fn register_font() {
+/// Registers the embedded font (once) for every plotters drawing.
+pub fn register_font() {
     static DONE: OnceLock<()> = OnceLock::new();
     DONE.get_or_init(|| {
         // DejaVu Sans is a valid TrueType font: registration cannot fail.

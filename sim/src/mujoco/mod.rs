@@ -44,6 +44,7 @@
 
 mod agent;
 mod env;
+pub mod kinematics;
 
 pub use agent::Agent;
 pub use env::ModularMujocoEnv;
