@@ -15,6 +15,7 @@
 //! `trainer` never see each other except through the message-shaped values
 //! passed here (observation and action batches, parameter vectors, returns).
 
+pub mod analyse;
 pub mod bench;
 pub mod bench_faults;
 pub mod bench_mujoco;

@@ -112,6 +112,11 @@ enum Command {
         #[arg(long, default_value_t = 8)]
         frames: usize,
     },
+    /// Analyses of a trajectory (`fgrl eval RUN --trajectory FILE`).
+    Analyse {
+        #[command(subcommand)]
+        what: Analysis,
+    },
     /// Start a run as separate trainer, policy and simulator processes over shared memory.
     Launch(fgrl_runtime::cli::LaunchArgs),
     /// A simulator process of a launched run.
@@ -157,6 +162,28 @@ enum Command {
         /// Output file (default: runs/bench/SUITE.jsonl).
         #[arg(long)]
         out: Option<PathBuf>,
+    },
+}
+
+#[derive(Subcommand)]
+enum Analysis {
+    /// The paper's goal analysis: goals received by pairs of symmetric nodes,
+    /// embedded with 1-D t-SNE, against time (SVG, PNG and CSV).
+    Goals {
+        /// Trajectory file.
+        trajectory: PathBuf,
+        /// Pairs NODE:NODE of one level (default: every left/right pair).
+        #[arg(long, value_delimiter = ',')]
+        pairs: Vec<String>,
+        /// Output folder (default: beside the trajectory).
+        #[arg(long)]
+        out: Option<PathBuf>,
+        /// t-SNE perplexity.
+        #[arg(long, default_value_t = 30.0)]
+        perplexity: f32,
+        /// Running mean over this many steps (the paper: 50).
+        #[arg(long, default_value_t = 50)]
+        smooth: usize,
     },
 }
 
@@ -248,6 +275,33 @@ fn run_command(command: Command) -> Result<()> {
                 r.distance,
                 r.html.display(),
                 r.filmstrip.display()
+            );
+            Ok(())
+        }
+        Command::Analyse {
+            what:
+                Analysis::Goals {
+                    trajectory,
+                    pairs,
+                    out,
+                    perplexity,
+                    smooth,
+                },
+        } => {
+            let a = fgrl_runtime::analyse::analyse_goals(
+                &trajectory,
+                &pairs,
+                out.as_deref(),
+                perplexity,
+                smooth,
+            )?;
+            for p in &a.pairs {
+                println!("pair {p}");
+            }
+            println!(
+                "figure {} (and .png), data {}",
+                a.figure.display(),
+                a.csv.display()
             );
             Ok(())
         }
