@@ -540,15 +540,17 @@ pub fn run(
             c.seconds = run_seconds(&plan.dir.join(&c.dir)).unwrap_or(0.0);
         }
     }
-    let queue: Mutex<VecDeque<usize>> = Mutex::new(
-        plan.index
-            .cells
-            .iter()
-            .enumerate()
-            .filter(|(_, c)| c.status != CellStatus::Finished)
-            .map(|(i, _)| i)
-            .collect(),
-    );
+    let mut order: Vec<usize> = (0..plan.index.cells.len())
+        .filter(|&i| plan.index.cells[i].status != CellStatus::Finished)
+        .collect();
+    if plan.spec.order == spec::RunOrder::SeedMajor {
+        let rank = |i: usize| {
+            let seed = plan.index.cells[i].seed;
+            plan.spec.seeds.iter().position(|&s| s == seed).unwrap_or(0)
+        };
+        order.sort_by_key(|&i| (rank(i), i));
+    }
+    let queue: Mutex<VecDeque<usize>> = Mutex::new(order.into_iter().collect());
     observe(&tracker.lock().expect("tracker lock").snapshot(None));
     let finished_now = std::sync::atomic::AtomicUsize::new(0);
     std::thread::scope(|scope| {

@@ -10,6 +10,7 @@
 //! parallel = 2               # cells at once (default: cores / threads)
 //! set = { run.generations = 1000, optimizer.sigma0 = 0.05 }   # every cell
 //! reference = "clustering"   # the paper's table `fgrl report` puts beside ours
+//! order = "seed-major"       # run every cell's first seed first (default "grid")
 //!
 //! [axes]                     # the grid: every combination of these values
 //! env.beta = [2, 4, 6]
@@ -17,6 +18,7 @@
 //! [[variants]]               # named groups of overrides, one more axis
 //! name = "fgnn"
 //! set = { model.kind = "fgnn" }
+//! # base = "../../configs/walker.toml"   # a variant may have its own base
 //! [[variants]]
 //! name = "fgnn-onestep"
 //! set = { model.kind = "fgnn", model.goal_periods = [1, 1] }
@@ -88,12 +90,27 @@ struct SweepTable {
     set: toml::Table,
     out: Option<PathBuf>,
     reference: Option<String>,
+    #[serde(default)]
+    order: RunOrder,
+}
+
+/// In which order a sweep runs its cells (it changes no cell).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum RunOrder {
+    /// The grid's order: all seeds of a cell, then the next cell.
+    #[default]
+    Grid,
+    /// Every cell's first seed, then every cell's second seed, ...: a
+    /// first look at every cell as early as possible.
+    SeedMajor,
 }
 
 #[derive(Deserialize)]
 #[serde(deny_unknown_fields)]
 struct VariantFile {
     name: String,
+    base: Option<PathBuf>,
     #[serde(default)]
     set: toml::Table,
 }
@@ -119,6 +136,8 @@ pub struct Axis {
 pub struct Variant {
     /// Name (the first part of its cells' names).
     pub name: String,
+    /// Its own base config (another agent, say), resolved like `sweep.base`.
+    pub base: Option<PathBuf>,
     /// Dotted key → value.
     pub set: Vec<(String, toml::Value)>,
 }
@@ -144,6 +163,8 @@ pub struct SweepSpec {
     pub out: Option<PathBuf>,
     /// The paper's table this sweep reproduces (`clustering`, `mujoco`).
     pub reference: Option<String>,
+    /// The order cells run in.
+    pub order: RunOrder,
     /// The grid's axes.
     pub axes: Vec<Axis>,
     /// The variants (empty: one unnamed variant).
@@ -164,6 +185,8 @@ pub struct CellSpec {
     pub values: Vec<(String, String)>,
     /// Master seed.
     pub seed: u64,
+    /// The base config: the variant's, else the sweep's.
+    pub base: PathBuf,
     /// `key=value` overrides of the base config, in application order.
     pub overrides: Vec<String>,
 }
@@ -261,14 +284,13 @@ impl SweepSpec {
             return Err(invalid("sweep.parallel must be at least 1".into()));
         }
         let base_dir = path.parent().unwrap_or(Path::new("."));
-        let base = if s.base.is_relative() {
-            base_dir.join(&s.base)
-        } else {
-            s.base.clone()
-        };
-        // One spelling of the base (and so of the files it names) whatever
+        // One spelling of a base (and so of the files it names) whatever
         // the working directory: cells compare their resolved configs.
-        let base = std::fs::canonicalize(&base).unwrap_or(base);
+        let resolve = |b: &Path| {
+            let b = if b.is_relative() { base_dir.join(b) } else { b.to_path_buf() };
+            std::fs::canonicalize(&b).unwrap_or(b)
+        };
+        let base = resolve(&s.base);
         let mut axes = Vec::new();
         for (key, v) in flat(&file.axes) {
             let toml::Value::Array(values) = v else {
@@ -305,6 +327,7 @@ impl SweepSpec {
             }
             variants.push(Variant {
                 name: v.name,
+                base: v.base.as_deref().map(resolve),
                 set: flat(&v.set),
             });
         }
@@ -318,6 +341,7 @@ impl SweepSpec {
             set: flat(&s.set),
             out: s.out,
             reference: s.reference,
+            order: s.order,
             axes,
             variants,
         })
@@ -397,6 +421,7 @@ impl SweepSpec {
                         variant: v.map(|v| v.name.clone()),
                         values: values.clone(),
                         seed,
+                        base: v.and_then(|v| v.base.clone()).unwrap_or_else(|| self.base.clone()),
                         overrides: o,
                     });
                 }
@@ -428,7 +453,7 @@ impl SweepSpec {
 
     /// A cell's resolved config: the base config with the cell's overrides.
     pub fn resolve(&self, cell: &CellSpec) -> Result<RunConfig, SpecError> {
-        RunConfig::load(&self.base, &cell.overrides).map_err(|cause| SpecError::Cell {
+        RunConfig::load(&cell.base, &cell.overrides).map_err(|cause| SpecError::Cell {
             path: self.path.display().to_string(),
             cell: cell.name.clone(),
             cause,
@@ -461,6 +486,7 @@ mod tests {
             set = { model.kind = "fgnn" }
             [[variants]]
             name = "fgnn-onestep"
+            base = "other.toml"
             set = { model.kind = "fgnn", model.goal_periods = [1, 1] }
             "#,
         );
@@ -484,6 +510,8 @@ mod tests {
         assert_eq!(names[8], "fgnn-onestep-beta2-sigma0_0.05-s1");
         let c = &cells[8];
         assert_eq!(c.group, "fgnn-onestep-beta2-sigma0_0.05");
+        assert_eq!(c.base, Path::new("experiments/other.toml"));
+        assert_eq!(cells[0].base, s.base);
         assert_eq!(
             c.overrides,
             [
