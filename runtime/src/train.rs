@@ -509,15 +509,12 @@ impl Experiment {
         }
 
         let t2 = Instant::now();
-        let l2 = self.config.optimizer.l2_decay;
+        // What each optimiser was told is the one fitness rule; one joint
+        // optimiser (`optimizer.mode = "joint"`) stands for every level.
+        let told = self.trainer.tell(&generation, &returns)?;
         let fitness: Vec<Vec<f64>> = (0..levels)
-            .map(|l| {
-                (0..lambda)
-                    .map(|k| returns[k][l] - l2 * mean_square(&generation.candidates[k][l]))
-                    .collect()
-            })
+            .map(|l| told[l.min(told.len() - 1)].clone())
             .collect();
-        self.trainer.tell(&generation, &returns)?;
         let t_tell = t2.elapsed().as_secs_f64();
 
         // The evaluation of the means, with the next generation's training
@@ -822,10 +819,6 @@ fn median_sorted(x: &[f64]) -> f64 {
         n if n % 2 == 1 => x[n / 2],
         n => 0.5 * (x[n / 2 - 1] + x[n / 2]),
     }
-}
-
-fn mean_square(x: &[f32]) -> f64 {
-    x.iter().map(|&v| (v as f64).powi(2)).sum::<f64>() / x.len().max(1) as f64
 }
 
 /// Loads `best.json` of a run folder.

@@ -257,3 +257,31 @@ fn tensorboard_events_read_back_equal_the_metrics() {
         }
     }
 }
+
+/// Under `optimizer.mode = "joint"` one optimiser is told one fitness (the
+/// top level's return less the L2 decay of all parameters); every level's
+/// fitness column shows it, as `PopulationTrainer::tell` returned it.
+#[test]
+fn joint_mode_metrics_show_the_fitness_the_optimiser_was_told() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut o = SMALL.to_vec();
+    o.extend(["optimizer.mode=joint", "run.generations=2"]);
+    let mut exp = Experiment::create(
+        common::config("configs/clustering/fgnn.toml", &o),
+        dir.path(),
+    )
+    .unwrap();
+    let r = exp.step_generation().unwrap();
+    assert_eq!(r.train_fitness_mean.len(), 3);
+    assert_eq!(r.train_fitness_mean[0], r.train_fitness_mean[2]);
+    assert_eq!(r.train_fitness_max[1], r.train_fitness_max[2]);
+    // Per level, the columns differ (each level's own return and decay).
+    let dir = tempfile::tempdir().unwrap();
+    let mut exp = Experiment::create(
+        common::config("configs/clustering/fgnn.toml", SMALL),
+        dir.path(),
+    )
+    .unwrap();
+    let r = exp.step_generation().unwrap();
+    assert_ne!(r.train_fitness_mean[0], r.train_fitness_mean[2]);
+}

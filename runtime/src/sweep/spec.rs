@@ -287,7 +287,11 @@ impl SweepSpec {
         // One spelling of a base (and so of the files it names) whatever
         // the working directory: cells compare their resolved configs.
         let resolve = |b: &Path| {
-            let b = if b.is_relative() { base_dir.join(b) } else { b.to_path_buf() };
+            let b = if b.is_relative() {
+                base_dir.join(b)
+            } else {
+                b.to_path_buf()
+            };
             std::fs::canonicalize(&b).unwrap_or(b)
         };
         let base = resolve(&s.base);
@@ -421,7 +425,9 @@ impl SweepSpec {
                         variant: v.map(|v| v.name.clone()),
                         values: values.clone(),
                         seed,
-                        base: v.and_then(|v| v.base.clone()).unwrap_or_else(|| self.base.clone()),
+                        base: v
+                            .and_then(|v| v.base.clone())
+                            .unwrap_or_else(|| self.base.clone()),
                         overrides: o,
                     });
                 }
