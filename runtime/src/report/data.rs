@@ -102,6 +102,34 @@ impl RunData {
         self.column(&format!("eval_return_l{top}"))
     }
 
+    /// Mean intrinsic reward per step of level `l` (below the top) in each
+    /// generation's evaluation, before `reward.scale`: the level's return
+    /// less the top level's (their difference is the scaled intrinsic sum)
+    /// over the evaluation's mean episode length. Empty when the run has no
+    /// such level or no intrinsic reward.
+    pub fn intrinsic_per_step(&self, l: usize) -> Vec<f64> {
+        let levels = self.metrics.levels();
+        let rw = &self.config.reward;
+        if l + 1 >= levels || !rw.intrinsic || rw.scale == 0.0 {
+            return Vec::new();
+        }
+        let episodes = self.config.run.eval_episodes.max(1) as f64;
+        let mine = self.column(&format!("eval_return_l{l}"));
+        let top = self.top_return();
+        let steps = self.column("env_steps");
+        let train = self.column("train_env_steps");
+        (0..mine.len())
+            .map(|g| {
+                let length = (steps[g] - train[g]) / episodes;
+                if length > 0.0 {
+                    (mine[g] - top[g]) / rw.scale as f64 / length
+                } else {
+                    f64::NAN
+                }
+            })
+            .collect()
+    }
+
     /// The first generation at which the task counts as solved, if any.
     pub fn solved_at(&self) -> Option<usize> {
         self.column("success_running20")

@@ -110,6 +110,13 @@ fn normalised_return(r: &RunData) -> Vec<f64> {
     }
 }
 
+fn intrinsic_l0(r: &RunData) -> Vec<f64> {
+    r.intrinsic_per_step(0)
+}
+fn intrinsic_l1(r: &RunData) -> Vec<f64> {
+    r.intrinsic_per_step(1)
+}
+
 fn metrics_for(study: &Study) -> Vec<Metric> {
     if study.is_clustering() {
         vec![
@@ -139,6 +146,19 @@ fn metrics_for(study: &Study) -> Vec<Metric> {
                 y_label: "return / paper's maximum",
                 y_range: None,
                 column: normalised_return,
+            },
+            // Goal following: 1 + cos per step, 1 when goals are ignored.
+            Metric {
+                stem: "intrinsic_l0",
+                y_label: "workers' intrinsic reward per step",
+                y_range: None,
+                column: intrinsic_l0,
+            },
+            Metric {
+                stem: "intrinsic_l1",
+                y_label: "sub-managers' intrinsic reward per step",
+                y_range: None,
+                column: intrinsic_l1,
             },
         ]
     }
@@ -216,7 +236,7 @@ fn figures(study: &Study) -> Vec<Figure> {
                     .collect();
                 out.push(Figure {
                     stem: format!("{}_vs_{suffix}_compared", m.stem),
-                    title: format!("{}: {what}, cells compared", study.title),
+                    title: format!("{}: {what} (cells compared)", study.title),
                     x_label: x_label.into(),
                     y_label: m.y_label.into(),
                     y_range: m.y_range,

@@ -117,7 +117,10 @@ fn ranges(fig: &Figure, panel: &Panel) -> ((f64, f64), (f64, f64)) {
 fn draw<DB: DrawingBackend>(root: DrawingArea<DB, Shift>, fig: &Figure) -> Result<(), String> {
     let e = |e: DrawingAreaErrorKind<DB::ErrorType>| e.to_string();
     root.fill(&WHITE).map_err(e)?;
-    let root = root.titled(&fig.title, (FONT, 20)).map_err(e)?;
+    // Long titles in a narrow figure get a smaller font rather than clipped.
+    let width = root.dim_in_pixel().0 as f64;
+    let size = (20.0f64).min(1.7 * width / fig.title.chars().count().max(1) as f64);
+    let root = root.titled(&fig.title, (FONT, size)).map_err(e)?;
     let cols = grid_cols(fig.panels.len());
     let rows = fig.panels.len().div_ceil(cols).max(1);
     let areas = root.split_evenly((rows, cols));
