@@ -3,8 +3,8 @@
 //! Budget: 300 generations of 64 candidates x 4 episodes (seed 1, the committed
 //! config). "Solved" is the paper's criterion: the running mean of the last 20
 //! evaluation success rates (64 episodes each, with the CMA means) exceeds 95%.
-//! Measured here: first generation at >= 95% success 78, solved at generation
-//! 115 (about 20 s on 2 cores).
+//! Measured here with the committed config (the paper's MinCut denominator,
+//! sigma0 0.05): solved at generation 71.
 
 mod common;
 
