@@ -929,3 +929,46 @@ fn kinematics_poses_equal_mujoco_forward() {
         assert_eq!(k.body_names()[1], "torso");
     }
 }
+
+/// `velocity_scale` multiplies the linear and angular velocity columns and
+/// nothing else; 1 (the default) leaves SMP's rows as they are.
+#[test]
+fn velocity_scale_scales_only_the_velocity_columns() {
+    let mut plain = env(Agent::Walker7);
+    let mut cfg = MujocoConfig::new(Agent::Walker7);
+    cfg.velocity_scale = 0.1;
+    let mut scaled = ModularMujocoEnv::new(&cfg).unwrap();
+    let (mut a, actions) = buffers(&plain);
+    let mut b = a.clone();
+    plain.reset(5, &mut a);
+    scaled.reset(5, &mut b);
+    let act: Vec<f32> = (0..actions.len())
+        .map(|i| if i % 2 == 0 { 0.7 } else { -0.4 })
+        .collect();
+    for _ in 0..20 {
+        plain.step(&act, &mut a);
+        scaled.step(&act, &mut b);
+    }
+    for node in 0..plain.spec().graph.num_nodes() {
+        let (ra, rb) = (row(&a, node), row(&b, node));
+        for c in 0..OBS_DIM {
+            let want = if (3..9).contains(&c) {
+                0.1 * ra[c]
+            } else {
+                ra[c]
+            };
+            assert!(
+                (rb[c] - want).abs() <= 1e-6 * want.abs().max(1.0),
+                "node {node} col {c}: {} vs {want}",
+                rb[c]
+            );
+        }
+    }
+    assert!(
+        a.iter().any(|v| v.abs() > 1.0),
+        "some velocity exceeds 1 unscaled"
+    );
+    cfg.velocity_scale = 0.0;
+    let e = ModularMujocoEnv::new(&cfg).unwrap_err().to_string();
+    assert!(e.contains("velocity_scale"), "{e}");
+}

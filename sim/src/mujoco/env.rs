@@ -45,6 +45,8 @@ struct Shared {
     reset_noise: ResetNoise,
     alive_bonus: f64,
     ctrl_cost_weight: f64,
+    /// [`MujocoConfig::velocity_scale`].
+    velocity_scale: f64,
 }
 
 /// A modular MuJoCo locomotion environment (see the [module docs](super)).
@@ -158,6 +160,9 @@ impl ModularMujocoEnv {
         }
         if config.max_steps == 0 {
             return Err(bad_param("max_steps", "must be at least 1"));
+        }
+        if !(config.velocity_scale > 0.0 && config.velocity_scale.is_finite()) {
+            return Err(bad_param("velocity_scale", "must be a positive number"));
         }
         let agent = config.agent;
         let nbody = m.ffi().nbody as usize;
@@ -292,6 +297,7 @@ impl ModularMujocoEnv {
             reset_noise: agent.reset_noise(),
             alive_bonus: agent.alive_bonus(),
             ctrl_cost_weight: agent.ctrl_cost_weight(),
+            velocity_scale: config.velocity_scale,
         })
     }
 
@@ -400,9 +406,10 @@ impl ModularMujocoEnv {
             row[0] = (p[0] - torso_x) as f32;
             row[1] = p[1] as f32;
             row[2] = p[2] as f32;
+            let vs = sh.velocity_scale;
             for k in 0..3 {
-                row[3 + k] = lin[k].clamp(-VEL_CLIP, VEL_CLIP) as f32;
-                row[6 + k] = v[k] as f32;
+                row[3 + k] = (lin[k].clamp(-VEL_CLIP, VEL_CLIP) * vs) as f32;
+                row[6 + k] = (v[k] * vs) as f32;
                 row[9 + k] = e[k] as f32;
             }
             row[12..16].fill(0.0);

@@ -10,8 +10,8 @@
 //! | cols | value |
 //! |---|---|
 //! | 0..3 | body position; x minus the torso's x |
-//! | 3..6 | linear velocity of the body origin, clipped to ±10 |
-//! | 6..9 | angular velocity |
+//! | 3..6 | linear velocity of the body origin, clipped to ±10 (times `velocity_scale`, default 1) |
+//! | 6..9 | angular velocity (times `velocity_scale`) |
 //! | 9..12 | orientation as an exponential map |
 //! | 12..16 | limb-type one-hot ([`Agent::limb_type`]) |
 //! | 16 | joint angle, `(deg(q) − lo)/(hi − lo)`; 0 for the torso |
@@ -90,6 +90,21 @@ pub struct MujocoConfig {
     /// Episode length limit.
     #[serde(default = "default_max_steps")]
     pub max_steps: usize,
+    /// Factor on the linear (after its ±10 clip) and angular velocity
+    /// columns of the observation. SMP's rows (1, the default) mix positions
+    /// of order 1 with velocities of order 10, so a network's first layer
+    /// and the intrinsic reward's state change are dominated by velocities;
+    /// 0.1 brings them to the positions' scale.
+    #[serde(default = "unit_scale", skip_serializing_if = "is_unit")]
+    pub velocity_scale: f64,
+}
+
+fn unit_scale() -> f64 {
+    1.0
+}
+
+fn is_unit(x: &f64) -> bool {
+    *x == 1.0
 }
 
 impl MujocoConfig {
@@ -100,6 +115,7 @@ impl MujocoConfig {
             model_file: None,
             frame_skip: DEFAULT_FRAME_SKIP,
             max_steps: DEFAULT_MAX_STEPS,
+            velocity_scale: 1.0,
         }
     }
 
