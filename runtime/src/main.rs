@@ -95,6 +95,9 @@ enum Command {
     Report {
         /// Run folder or sweep folder.
         dir: PathBuf,
+        /// Where to write the report (default: DIR/report).
+        #[arg(long)]
+        out: Option<PathBuf>,
     },
     /// Turn a MuJoCo trajectory (`fgrl eval RUN --trajectory FILE`) into a
     /// self-contained HTML page to watch and a filmstrip PNG.
@@ -245,8 +248,11 @@ fn run_command(command: Command) -> Result<()> {
             dry_run,
             quiet,
         } => sweep_cmd(&sweep, out, parallel, dry_run, quiet),
-        Command::Report { dir } => {
-            let out = fgrl_runtime::report::report(&dir)?;
+        Command::Report { dir, out } => {
+            let out = match out {
+                Some(o) => fgrl_runtime::report::report_to(&dir, &o)?,
+                None => fgrl_runtime::report::report(&dir)?,
+            };
             print!("{}", out.table_markdown);
             println!(
                 "report: {} ({} files; open {})",

@@ -327,8 +327,13 @@ img {{ max-width: 100%; border: 1px solid #ddd; margin: 8px 0; }}
 
 /// Writes the report of a run folder or a sweep folder into `DIR/report/`.
 pub fn report(dir: &Path) -> Result<ReportOutput, ReportError> {
+    report_to(dir, &dir.join("report"))
+}
+
+/// Writes the report of `dir` into `out` (a results folder, say).
+pub fn report_to(dir: &Path, out: &Path) -> Result<ReportOutput, ReportError> {
     let study = Study::load(dir)?;
-    let out = dir.join("report");
+    let out = out.to_path_buf();
     std::fs::create_dir_all(&out).map_err(|e| ReportError::Write {
         path: out.display().to_string(),
         message: e.to_string(),
