@@ -32,6 +32,7 @@ pub mod render;
 pub mod report;
 pub mod roles;
 pub mod rollout;
+pub mod sensitivity;
 pub mod sim_client;
 pub mod sweep;
 pub mod tensorboard;

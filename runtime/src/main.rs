@@ -115,7 +115,8 @@ enum Command {
         #[arg(long, default_value_t = 8)]
         frames: usize,
     },
-    /// Analyses of a trajectory (`fgrl eval RUN --trajectory FILE`).
+    /// Analyses: the goals of a trajectory (`fgrl eval RUN --trajectory FILE`),
+    /// the step-size sensitivity of a config.
     Analyse {
         #[command(subcommand)]
         what: Analysis,
@@ -187,6 +188,34 @@ enum Analysis {
         /// Running mean over this many steps (the paper: 50).
         #[arg(long, default_value_t = 50)]
         smooth: usize,
+    },
+    /// How much a CMA-ES step size changes each level's outputs at a fresh
+    /// run's means (argmax goals or actions changed; relative change of
+    /// vectors), to choose `optimizer.sigma0`.
+    Sigma {
+        /// Run config (TOML).
+        config: PathBuf,
+        /// Override a config value (repeatable).
+        #[arg(long = "set", value_name = "KEY=VALUE")]
+        set: Vec<String>,
+        /// Step sizes to measure.
+        #[arg(long, value_delimiter = ',', default_values_t = [0.01, 0.02, 0.05, 0.1, 0.25, 0.5])]
+        sigmas: Vec<f64>,
+        /// Initial means (run seeds SEED, SEED+1, ...).
+        #[arg(long, default_value_t = 4)]
+        means: usize,
+        /// Candidates per mean, level and step size.
+        #[arg(long, default_value_t = 8)]
+        perturbations: usize,
+        /// Longest reference episode in steps.
+        #[arg(long, default_value_t = 200)]
+        steps: usize,
+        /// Also find, per level, the step size giving this change.
+        #[arg(long)]
+        target: Option<f64>,
+        /// Write the table as CSV here.
+        #[arg(long)]
+        csv: Option<PathBuf>,
     },
 }
 
@@ -309,6 +338,44 @@ fn run_command(command: Command) -> Result<()> {
                 a.figure.display(),
                 a.csv.display()
             );
+            Ok(())
+        }
+        Command::Analyse {
+            what:
+                Analysis::Sigma {
+                    config,
+                    set,
+                    sigmas,
+                    means,
+                    perturbations,
+                    steps,
+                    target,
+                    csv,
+                },
+        } => {
+            let cfg = RunConfig::load(&config, &set)?;
+            let opts = fgrl_runtime::sensitivity::SensitivityOptions {
+                sigmas,
+                means,
+                perturbations,
+                steps,
+                target,
+            };
+            let r = fgrl_runtime::sensitivity::measure(&cfg, &opts)?;
+            println!(
+                "{}: change of each level's outputs at a fresh run's means ({} means x {} candidates, {} reference steps; the config's sigma0 = {})",
+                config.display(),
+                means,
+                perturbations,
+                r.reference_steps,
+                r.config_sigma0
+            );
+            print!("{}", r.markdown());
+            if let Some(path) = csv {
+                std::fs::write(&path, r.csv())
+                    .with_context(|| format!("cannot write {}", path.display()))?;
+                println!("csv {}", path.display());
+            }
             Ok(())
         }
         Command::Profile { run_dir, trace } => {
