@@ -203,6 +203,14 @@ pub struct PolicyState {
     goals: Vec<Vec<f32>>,
     prev_state: Vec<f32>,
     next_h0: Vec<Vec<f32>>,
+    /// The observation [`Policy::intrinsic`] encoded into `next_h0` (levels
+    /// below the top), while `next_h0_valid`: the next [`Policy::act`] on
+    /// the same observation with the same parameter slices takes those
+    /// representations instead of encoding it again (the same arithmetic, so
+    /// the same bits).
+    next_obs: Vec<f32>,
+    next_params: Vec<(usize, usize)>,
+    next_h0_valid: bool,
     achieved: Vec<Vec<f32>>,
     // scratch
     side_a: Vec<f32>,
@@ -439,6 +447,9 @@ impl Policy {
                 .collect(),
             prev_state: vec![0.0; self.num_nodes * self.state_dim],
             next_h0: levels.iter().map(|l| vec![0.0; l.len() * rep]).collect(),
+            next_obs: vec![0.0; self.num_nodes * self.obs_dim],
+            next_params: vec![(0, 0); levels.len()],
+            next_h0_valid: false,
             achieved: levels
                 .iter()
                 .map(|l| vec![0.0; l.len() * self.state_dim])
@@ -458,6 +469,7 @@ impl Policy {
     /// Starts a new episode in `state`.
     pub fn reset(&self, state: &mut PolicyState) {
         state.t = 0;
+        state.next_h0_valid = false;
         for g in &mut state.goals {
             g.fill(0.0);
         }
@@ -574,9 +586,27 @@ impl Policy {
                 need_hf[l - 1] = true;
             }
         }
-        // Bottom-up encoding.
-        self.encode_workers(params[0], obs, &mut st.h0[0]);
-        for (l, &p) in params.iter().enumerate().take(max_h0 + 1).skip(1) {
+        // Bottom-up encoding, or the levels below the top that the intrinsic
+        // reward already encoded from this observation.
+        let same_params = || {
+            params
+                .iter()
+                .zip(&st.next_params)
+                .take(top)
+                .all(|(p, &(ptr, len))| p.as_ptr() as usize == ptr && p.len() == len)
+        };
+        let reused = if st.next_h0_valid && st.next_obs[..] == obs[..] && same_params() {
+            let below_top = max_h0.min(top.saturating_sub(1));
+            for l in 0..=below_top {
+                std::mem::swap(&mut st.h0[l], &mut st.next_h0[l]);
+            }
+            below_top + 1
+        } else {
+            self.encode_workers(params[0], obs, &mut st.h0[0]);
+            1
+        };
+        st.next_h0_valid = false;
+        for (l, &p) in params.iter().enumerate().take(max_h0 + 1).skip(reused) {
             self.encode_level_in(l, p, &mut st.h0, &mut st.side_a, &mut st.hidden);
         }
         // Message passing on the levels that need final representations.
@@ -910,6 +940,11 @@ impl Policy {
                         }
                         out[l] = sum / levels[l].len() as f32;
                     }
+                    st.next_obs.copy_from_slice(next_obs);
+                    for (slot, p) in st.next_params.iter_mut().zip(params) {
+                        *slot = (p.as_ptr() as usize, p.len());
+                    }
+                    st.next_h0_valid = true;
                 }
             }
         }

@@ -299,3 +299,60 @@ fn bad_params_are_refused_with_level() {
     let msg = p.check_params(&[&v]).unwrap_err().to_string();
     assert!(msg.contains("level 0") && msg.contains("2911"), "{msg}");
 }
+
+/// The intrinsic reward encodes the next observation; the following `act`
+/// reuses that encoding instead of computing it again. Actions and goals
+/// must be the same bits as from a state that never computed an intrinsic
+/// reward, also when the goals are held (the top level not recomputed) and
+/// when `act` is given another observation or other parameters.
+#[test]
+fn act_after_intrinsic_equals_act_alone() {
+    let spec = walker_spec();
+    let h = walker_hierarchy(&spec);
+    for periods in [vec![1, 1], vec![2, 3]] {
+        let mut cfg = config(ModelKind::Fgnn);
+        cfg.goal_activation = GoalActivation::Tanh;
+        cfg.goal_periods = Some(periods.clone());
+        let policy = Policy::new(&cfg, &spec, Some(h.clone())).unwrap();
+        let params = random_params(&policy.param_counts(), 5);
+        let other = random_params(&policy.param_counts(), 6);
+        let refs: Vec<&[f32]> = params.iter().map(|p| p.as_slice()).collect();
+        let other_refs: Vec<&[f32]> = other.iter().map(|p| p.as_slice()).collect();
+        let (mut with, mut alone) = (policy.new_state(), policy.new_state());
+        let (mut a1, mut a2) = (vec![0.0; spec.action_len()], vec![0.0; spec.action_len()]);
+        let mut r_int = vec![0.0; 3];
+        let mut x = 0.3f32;
+        let mut obs_at = |t: usize| -> Vec<f32> {
+            (0..spec.obs_len())
+                .map(|i| {
+                    x = (x * 3.7 + 0.11 * (i + t) as f32).sin();
+                    x
+                })
+                .collect()
+        };
+        let mut obs = obs_at(0);
+        for t in 0..40 {
+            // Every 7th step: the intrinsic reward sees a different observation
+            // than the next act; every 11th: act runs with other parameters.
+            let p = if t % 11 == 10 { &other_refs } else { &refs };
+            policy.act(p, &obs, &mut with, &mut a1);
+            policy.act(p, &obs, &mut alone, &mut a2);
+            assert_eq!(a1, a2, "{periods:?}: actions differ at step {t}");
+            for l in 0..2 {
+                assert_eq!(
+                    with.goals(l),
+                    alone.goals(l),
+                    "{periods:?}: goals of level {l} at step {t}"
+                );
+            }
+            let next = obs_at(t + 1);
+            let seen = if t % 7 == 6 {
+                obs_at(t + 100)
+            } else {
+                next.clone()
+            };
+            policy.intrinsic(&refs, IntrinsicKind::Cosine, &seen, &mut with, &mut r_int);
+            obs = next;
+        }
+    }
+}
