@@ -10,6 +10,7 @@ use anyhow::{Context, Result};
 use indicatif::{ProgressBar, ProgressStyle};
 
 use crate::config::RunConfig;
+use crate::exit;
 use crate::launch::{launch, LaunchPlan};
 use crate::metrics::GenerationRecord;
 use crate::roles::{run_policy, run_sim, run_trainer, TrainerStart};
@@ -116,17 +117,12 @@ fn stopped(e: &crate::roles::RoleError) -> bool {
     e.is_stop()
 }
 
-/// Exit code of a role process that failed for a reason a restart does not
-/// fix (see [`crate::roles::RoleError::is_fatal`]); `fgrl launch` then stops
-/// the run instead of starting the process again.
-pub const FATAL_EXIT: i32 = 3;
-
 fn failed(e: crate::roles::RoleError, what: String) -> Result<i32> {
     let fatal = e.is_fatal();
     let e = anyhow::Error::new(e).context(what);
     if fatal {
         eprintln!("fgrl: error: {e:#}");
-        Ok(FATAL_EXIT)
+        Ok(exit::FATAL)
     } else {
         Err(e)
     }
@@ -136,8 +132,8 @@ fn failed(e: crate::roles::RoleError, what: String) -> Result<i32> {
 pub fn sim(a: SimArgs) -> Result<i32> {
     let cfg = RunConfig::load(&a.run.config, &a.run.set)?;
     match run_sim(&a.run.run_id, &cfg, a.index, a.managed, a.run.profile_dir) {
-        Ok(()) => Ok(0),
-        Err(e) if stopped(&e) => Ok(130),
+        Ok(()) => Ok(exit::OK),
+        Err(e) if stopped(&e) => Ok(exit::INTERRUPTED),
         Err(e) => failed(
             e,
             match a.index {
@@ -152,8 +148,8 @@ pub fn sim(a: SimArgs) -> Result<i32> {
 pub fn policy(a: PolicyArgs) -> Result<i32> {
     let cfg = RunConfig::load(&a.run.config, &a.run.set)?;
     match run_policy(&a.run.run_id, &cfg, a.run.profile_dir) {
-        Ok(()) => Ok(0),
-        Err(e) if stopped(&e) => Ok(130),
+        Ok(()) => Ok(exit::OK),
+        Err(e) if stopped(&e) => Ok(exit::INTERRUPTED),
         Err(e) => failed(e, "policy".into()),
     }
 }
@@ -209,8 +205,8 @@ pub fn trainer(a: TrainerArgs) -> Result<i32> {
     });
     bar.finish();
     match finished {
-        Ok(true) => Ok(0),
-        Ok(false) => Ok(130),
+        Ok(true) => Ok(exit::OK),
+        Ok(false) => Ok(exit::INTERRUPTED),
         Err(e) => failed(e, "trainer".into()),
     }
 }
@@ -267,9 +263,9 @@ pub fn launch_cmd(a: LaunchArgs) -> Result<i32> {
     let dir = plan.run_dir.display().to_string();
     if launch(&plan, stop)? {
         eprintln!("fgrl launch: done; run folder {dir}");
-        Ok(0)
+        Ok(exit::OK)
     } else {
         eprintln!("fgrl launch: interrupted; continue with `fgrl launch --resume {dir}`");
-        Ok(130)
+        Ok(exit::INTERRUPTED)
     }
 }

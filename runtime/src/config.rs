@@ -150,7 +150,7 @@ pub struct RunConfig {
     #[serde(default)]
     pub optimizer: OptimizerConfig,
     /// The process graph of `fgrl launch` (validated by
-    /// [`crate::ipc::graph::ProcessGraph::from_config`]; `fgrl train` ignores it).
+    /// [`crate::processes::ProcessGraph::from_config`]; `fgrl train` ignores it).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub processes: Option<toml::Table>,
 }

@@ -18,8 +18,8 @@ use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 use crate::config::RunConfig;
-use crate::ipc::graph::{GraphError, ProcessGraph};
-use crate::ipc::{check_run_id, cleanup_dead_nodes, remove_run_files, IpcError};
+use crate::processes::{GraphError, ProcessGraph};
+use fgrl_ipc::{check_run_id, cleanup_dead_nodes, remove_run_files, IpcError};
 
 /// How long children get to stop after SIGTERM before SIGKILL.
 pub const GRACE: Duration = Duration::from_secs(10);
@@ -141,7 +141,7 @@ impl LaunchPlan {
         }
         if role != "trainer" {
             c.arg("--profile-dir")
-                .arg(self.run_dir.join(crate::profile::DIR));
+                .arg(self.run_dir.join(fgrl_ipc::profiler::DIR));
         }
         if role == "trainer" && self.quiet {
             c.arg("--quiet");
@@ -462,7 +462,7 @@ fn supervise(plan: &LaunchPlan, stop: Arc<AtomicBool>) -> Result<bool, LaunchErr
             }
             // fgrl's own processes say so by their exit code (an external
             // command's codes are its own).
-            if status.code() == Some(crate::cli::FATAL_EXIT) && !matches!(role, Role::External(_)) {
+            if status.code() == Some(crate::exit::FATAL) && !matches!(role, Role::External(_)) {
                 log.note(&format!(
                     "{role} failed for a reason a restart does not fix (its error is above); stopping the run"
                 ));

@@ -1,31 +1,36 @@
 //! # fgrl-runtime: the `fgrl` command and the loops that wire the roles
 //!
-//! Owns run configs ([`config`]), episodes ([`rollout`]: sim → policy → sim,
-//! per-level returns), the in-process training loop with its run folder
-//! ([`train`], [`metrics`]), evaluation trajectories ([`trajectory`]) and the
-//! benchmarks ([`bench`](mod@bench), [`bench_mujoco`], [`bench_runtime`],
-//! [`bench_faults`]). The multi-process runtime is [`ipc`] (the shared-memory
-//! data plane and the wire protocol), [`roles`] (the simulator, policy and
-//! trainer processes), [`launch`] (the supervisor) and [`sim_client`] (the
-//! simulator side of the protocol, for external simulators in Rust too, with
-//! [`external`] for the agent they declare). The cargo feature `mujoco`
-//! (default) adds the modular MuJoCo environments (`env.kind = "mujoco"`).
+//! Owns run configs ([`config`], [`external`] for simulators outside fgrl,
+//! [`processes`] for the process graph of `fgrl launch`), episodes
+//! ([`rollout`]: sim → policy → sim, per-level returns), the in-process
+//! training loop with its run folder ([`train`], [`metrics`],
+//! [`tensorboard`]), evaluation trajectories ([`trajectory`]), sweeps
+//! ([`sweep`]), reports and figures ([`report`], [`analyse`], `render`,
+//! [`sensitivity`]), the
+//! benchmarks ([`bench`](mod@bench)), the role processes of the multi-process
+//! runtime ([`roles`]: simulator, policy, trainer), the supervisor
+//! ([`launch`]), its command line ([`cli`]), the latency report
+//! ([`profile`]) and the exit codes ([`exit`]). The wire protocol, the
+//! shared-memory data plane and the simulator side are the `fgrl-ipc` crate.
+//! The cargo feature `mujoco` (default) adds the modular MuJoCo environments
+//! (`env.kind = "mujoco"`).
 //!
-//! The runtime is the only crate that knows all others; `sim`, `policy` and
-//! `trainer` never see each other except through the message-shaped values
-//! passed here (observation and action batches, parameter vectors, returns).
+//! The runtime is the only crate that knows all others. `trainer` sees
+//! neither environments nor models; `policy` sees environments only through
+//! `fgrl_sim::EnvSpec` (the agent graph and the sizes it builds models for),
+//! never an environment's dynamics; `sim` sees neither. What passes between
+//! them here is message-shaped: observation and action batches, parameter
+//! vectors, returns.
 
 pub mod analyse;
 pub mod bench;
-pub mod bench_faults;
-pub mod bench_mujoco;
-pub mod bench_runtime;
 pub mod cli;
 pub mod config;
+pub mod exit;
 pub mod external;
-pub mod ipc;
 pub mod launch;
 pub mod metrics;
+pub mod processes;
 pub mod profile;
 #[cfg(feature = "mujoco")]
 pub mod render;
@@ -33,7 +38,6 @@ pub mod report;
 pub mod roles;
 pub mod rollout;
 pub mod sensitivity;
-pub mod sim_client;
 pub mod sweep;
 pub mod tensorboard;
 pub mod train;

@@ -8,8 +8,10 @@ use anyhow::{Context, Result};
 use clap::{Parser, Subcommand};
 use indicatif::{ProgressBar, ProgressStyle};
 
-use fgrl_runtime::bench::{run_suite, ClusteringBench};
+use fgrl_runtime::bench::run_suite;
+use fgrl_runtime::bench::suite::ClusteringBench;
 use fgrl_runtime::config::RunConfig;
+use fgrl_runtime::exit;
 use fgrl_runtime::metrics::GenerationRecord;
 use fgrl_runtime::train::{eval_run, Experiment};
 use fgrl_runtime::trajectory::write_trajectory;
@@ -222,7 +224,7 @@ enum Analysis {
 fn main() {
     if let Err(e) = real_main() {
         eprintln!("fgrl: error: {e:#}");
-        std::process::exit(1);
+        std::process::exit(exit::ERROR);
     }
 }
 
@@ -238,7 +240,7 @@ fn install_ctrl_c() -> Result<Arc<AtomicBool>> {
             s.store(true, Ordering::SeqCst);
         } else {
             eprintln!("\nfgrl: stopped; resume repeats the unfinished generation");
-            std::process::exit(130);
+            std::process::exit(exit::INTERRUPTED);
         }
     })
     .context("installing the Ctrl-C handler")?;
@@ -253,8 +255,8 @@ fn real_main() -> Result<()> {
         Command::Policy(a) => fgrl_runtime::cli::policy(a)?,
         Command::Trainer(a) => fgrl_runtime::cli::trainer(a)?,
         Command::BenchPeer { run_id } => {
-            fgrl_runtime::bench_runtime::peer(&run_id)?;
-            0
+            fgrl_runtime::bench::runtime::peer(&run_id)?;
+            exit::OK
         }
         other => return run_command(other),
     };
@@ -587,7 +589,7 @@ fn sweep_cmd(
         Ok(())
     } else {
         eprintln!("fgrl sweep: interrupted; run the same command again to continue");
-        std::process::exit(130);
+        std::process::exit(exit::INTERRUPTED);
     }
 }
 
@@ -691,6 +693,6 @@ fn drive(exp: &mut Experiment, stop: &AtomicBool, quiet: bool) -> Result<()> {
             "fgrl: interrupted at generation {}; continue with `fgrl resume {dir}`",
             exp.generation()
         );
-        std::process::exit(130);
+        std::process::exit(exit::INTERRUPTED);
     }
 }

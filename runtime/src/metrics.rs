@@ -16,8 +16,6 @@ use std::path::{Path, PathBuf};
 
 use serde::{Deserialize, Serialize};
 
-use crate::train::StageTimes;
-
 /// Evaluations the "solved" criterion averages over.
 pub const SOLVED_WINDOW: usize = 20;
 /// Mean success over the window above which the task counts as solved.
@@ -308,6 +306,37 @@ impl MetricsTable {
             .iter()
             .filter(|h| h.starts_with("eval_return_l"))
             .count()
+    }
+}
+
+/// Per-stage wall time of a generation, in seconds.
+///
+/// A generation's evaluation and the next generation's training episodes run
+/// as one batch ([`crate::train::Experiment::step_generation`]); that batch's time is split
+/// between the two by env steps.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct StageTimes {
+    /// CMA-ES sampling.
+    pub ask: f64,
+    /// Training episodes (their share of a shared batch).
+    pub episodes: f64,
+    /// CMA-ES update.
+    pub tell: f64,
+    /// Evaluation of the means (its share of a shared batch).
+    pub eval: f64,
+}
+
+/// The median of `values` (sorted in place; NaN when empty).
+pub fn median(values: &mut [f64]) -> f64 {
+    values.sort_by(f64::total_cmp);
+    median_sorted(values)
+}
+
+pub(crate) fn median_sorted(x: &[f64]) -> f64 {
+    match x.len() {
+        0 => f64::NAN,
+        n if n % 2 == 1 => x[n / 2],
+        n => 0.5 * (x[n / 2 - 1] + x[n / 2]),
     }
 }
 

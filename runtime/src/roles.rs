@@ -26,23 +26,23 @@ use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
 use crate::config::{EnvConfig, RunConfig};
-use crate::external::AgentDecl;
-use crate::ipc::graph::{GraphError, ProcessGraph};
-use crate::ipc::protocol::{
-    check_peer, control, flags, get_name, join_flags, join_status, now_ns, random_id, returns_kind,
-    session_channel, slot_kind, ActHeader, EpisodeReturn, EpisodeTag, JoinReply, JoinRequest,
-    ObsHeader, ParamsHeader, Phase, ReturnsHeader, SlotCommand, SlotReport, ANY_SEAT,
-    LAYOUT_FINGERPRINT, MAX_LEVELS, PROTOCOL_VERSION,
-};
-use crate::ipc::{self, IpcError, Ports, Receiver, RunNode, Sender, Waiter, Wake, LIVENESS_TICK};
 use crate::metrics::GenerationRecord;
-use crate::profile::{Hop, Profiler};
+use crate::processes::{GraphError, ProcessGraph};
 use crate::rollout::{EnvPrototype, EpisodeResult, SetupError};
-use crate::sim_client::{
-    self, stats_from_wire, ClientError, ClientOptions, JOIN_CHANNEL, JOIN_CHANNEL_PORTS,
-    REPLY_CHANNEL, REPLY_CHANNEL_PORTS,
-};
 use crate::train::{build_parts, BatchPhase, EpisodeBatch, EpisodeRunner, Experiment, TrainError};
+use fgrl_ipc::agent::AgentDecl;
+use fgrl_ipc::channels::{self, JOIN_CHANNEL_PORTS, REPLY_CHANNEL_PORTS};
+use fgrl_ipc::client::{self as sim_client, stats_from_wire, ClientError, ClientOptions};
+use fgrl_ipc::profiler::{Hop, Profiler};
+use fgrl_ipc::protocol::{
+    check_peer, control, flags, get_name, join_flags, join_status, now_ns, random_id, returns_kind,
+    slot_kind, ActHeader, EpisodeReturn, EpisodeTag, JoinReply, JoinRequest, ObsHeader,
+    ParamsHeader, Phase, ReturnsHeader, SlotCommand, SlotReport, ANY_SEAT, LAYOUT_FINGERPRINT,
+    MAX_LEVELS, PROTOCOL_VERSION,
+};
+use fgrl_ipc::{
+    self as ipc, IpcError, Ports, Receiver, RunNode, Sender, Waiter, Wake, LIVENESS_TICK,
+};
 use fgrl_policy::{LevelReturns, Policy, PolicyState, RewardConfig};
 
 /// How long a process waits for its peers to appear at start-up.
@@ -105,12 +105,6 @@ impl RoleError {
     }
 }
 
-fn channel_params() -> &'static str {
-    "params"
-}
-fn channel_returns() -> &'static str {
-    "returns"
-}
 fn protocol(e: String) -> IpcError {
     IpcError::Protocol(e)
 }
@@ -120,7 +114,7 @@ fn protocol(e: String) -> IpcError {
 /// Runs a simulator of the config's environment until the run is over:
 /// seat `index` of `processes.sim` (`fgrl launch`'s), or with `None` any
 /// free external seat. Its latency counters go to `profile_dir` (see
-/// [`crate::profile`]) at checkpoints and when it stops. `managed`: started
+/// [`fgrl_ipc::profiler`]) at checkpoints and when it stops. `managed`: started
 /// by `fgrl launch`, which restarts it when it dies.
 pub fn run_sim(
     run_id: &str,
@@ -564,11 +558,11 @@ impl PolicyCtx<'_> {
     }
     /// The channel that wakes lane `k` (internal to this process).
     fn lane_channel(&self, k: usize) -> String {
-        format!("policy/{:016x}/lane{k}", self.session)
+        channels::policy_lane(self.session, k)
     }
     /// The channel lanes wake the control thread on.
     fn control_channel(&self) -> String {
-        format!("policy/{:016x}/control", self.session)
+        channels::policy_control(self.session)
     }
 }
 
@@ -709,10 +703,10 @@ fn control_loop(
         spec,
         morphology: morphology.as_deref(),
     };
-    let params_rx = node.receiver::<f32, ParamsHeader>(channel_params())?;
-    let returns_tx = node.sender::<EpisodeReturn, ReturnsHeader>(channel_returns(), 1024)?;
-    let join_rx = node.receiver_with::<u32, JoinRequest>(JOIN_CHANNEL, JOIN_CHANNEL_PORTS)?;
-    let reply_tx = node.sender_with::<u8, JoinReply>(REPLY_CHANNEL, 256, REPLY_CHANNEL_PORTS)?;
+    let params_rx = node.receiver::<f32, ParamsHeader>(channels::PARAMS)?;
+    let returns_tx = node.sender::<EpisodeReturn, ReturnsHeader>(channels::RETURNS, 1024)?;
+    let join_rx = node.receiver_with::<u32, JoinRequest>(channels::JOIN, JOIN_CHANNEL_PORTS)?;
+    let reply_tx = node.sender_with::<u8, JoinReply>(channels::REPLY, 256, REPLY_CHANNEL_PORTS)?;
     let lane_tx = (0..ctx.lanes)
         .map(|k| node.sender::<u8, u64>(&ctx.lane_channel(k), 1))
         .collect::<Result<Vec<_>, _>>()?;
@@ -1073,9 +1067,9 @@ fn lane_loop(ctx: &PolicyCtx<'_>, lane: usize, stop: &AtomicBool) -> Result<(), 
                     nonce: m.nonce,
                     seat: m.seat,
                     obs_rx: node
-                        .receiver::<f32, ObsHeader>(&session_channel(m.seat, m.session, "obs"))?,
+                        .receiver::<f32, ObsHeader>(&channels::session(m.seat, m.session, "obs"))?,
                     act_tx: node.sender::<f32, ActHeader>(
-                        &session_channel(m.seat, m.session, "act"),
+                        &channels::session(m.seat, m.session, "act"),
                         m.num_slots * act_len,
                     )?,
                     slots: (0..m.num_slots).map(|_| SlotRun::new(ctx.policy)).collect(),
@@ -1335,9 +1329,9 @@ impl IpcRunner {
                 sizes.len()
             )));
         }
-        let returns_rx = node.receiver::<EpisodeReturn, ReturnsHeader>(channel_returns())?;
+        let returns_rx = node.receiver::<EpisodeReturn, ReturnsHeader>(channels::RETURNS)?;
         let total: usize = sizes.iter().sum();
-        let params_tx = node.sender::<f32, ParamsHeader>(channel_params(), total * 8)?;
+        let params_tx = node.sender::<f32, ParamsHeader>(channels::PARAMS, total * 8)?;
         params_tx.wait_connected(&node, STARTUP_TIMEOUT)?;
         Ok(IpcRunner {
             node,
@@ -1615,7 +1609,7 @@ pub fn run_trainer(
     let runner = match IpcRunner::connect(
         node,
         exp.policy().param_counts(),
-        Some(exp.run_dir().join(crate::profile::DIR)),
+        Some(exp.run_dir().join(fgrl_ipc::profiler::DIR)),
         exp.config().run.checkpoint_every,
     ) {
         Ok(r) => r,

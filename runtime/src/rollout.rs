@@ -24,6 +24,9 @@ pub enum SetupError {
     /// A config combination is not supported.
     #[error("config: {0}")]
     Config(String),
+    /// The `[env] kind = "external"` table is not valid.
+    #[error(transparent)]
+    External(#[from] crate::external::ExternalError),
 }
 
 /// A prototype environment, cloned into every parallel slot.
@@ -238,50 +241,5 @@ impl Slot {
             steps: self.returns.steps,
             stats: self.env.episode_stats(),
         }
-    }
-}
-
-/// SplitMix64: derives independent episode seeds from the run seed.
-pub fn mix_seed(parts: &[u64]) -> u64 {
-    let mut h: u64 = 0x243f_6a88_85a3_08d3;
-    for &p in parts {
-        h ^= p;
-        h = h.wrapping_add(0x9e37_79b9_7f4a_7c15);
-        let mut z = h;
-        z = (z ^ (z >> 30)).wrapping_mul(0xbf58_476d_1ce4_e5b9);
-        z = (z ^ (z >> 27)).wrapping_mul(0x94d0_49bb_1331_11eb);
-        h = z ^ (z >> 31);
-    }
-    h
-}
-
-/// Seed of training episode `episode` of candidate `who` (0 for every candidate
-/// under common random numbers) in generation `generation`.
-pub fn train_episode_seed(run_seed: u64, generation: u64, who: u64, episode: u64) -> u64 {
-    mix_seed(&[run_seed, generation, 1, who, episode])
-}
-
-/// Seed of evaluation episode `episode` of the means after generation `generation`.
-pub fn eval_episode_seed(run_seed: u64, generation: u64, episode: u64) -> u64 {
-    mix_seed(&[run_seed, generation, 2, episode])
-}
-
-/// Seed of episode `episode` of parameter set `set` in a batch of generation
-/// `generation`: [`eval_episode_seed`] for an evaluation, else
-/// [`train_episode_seed`] (every set shares the seeds with `common_seeds`).
-/// The one rule of the in-process loop and of the policy process.
-pub fn batch_episode_seed(
-    run_seed: u64,
-    generation: u64,
-    eval: bool,
-    common_seeds: bool,
-    set: u64,
-    episode: u64,
-) -> u64 {
-    if eval {
-        eval_episode_seed(run_seed, generation, episode)
-    } else {
-        let who = if common_seeds { 0 } else { set };
-        train_episode_seed(run_seed, generation, who, episode)
     }
 }

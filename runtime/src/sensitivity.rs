@@ -32,7 +32,8 @@ use fgrl_policy::{GoalActivation, Policy};
 use fgrl_sim::ActionSpace;
 
 use crate::config::RunConfig;
-use crate::rollout::{mix_seed, EnvPrototype};
+use crate::rollout::EnvPrototype;
+use fgrl_ipc::seeds::mix_seed;
 use crate::train::{build_parts, initial_means, TrainError};
 
 /// What is measured, and on how much data.

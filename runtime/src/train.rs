@@ -24,10 +24,9 @@ use fgrl_trainer::{
 };
 
 use crate::config::RunConfig;
-use crate::metrics::{GenerationRecord, MetricsCsv};
-use crate::rollout::{
-    batch_episode_seed, build_hierarchy, mix_seed, EnvPrototype, EpisodeResult, SetupError, Slot,
-};
+use crate::metrics::{median_sorted, GenerationRecord, MetricsCsv, StageTimes};
+use crate::rollout::{build_hierarchy, EnvPrototype, EpisodeResult, SetupError, Slot};
+use fgrl_ipc::seeds::{batch_episode_seed, mix_seed};
 
 /// Errors of a training run.
 #[derive(Debug, thiserror::Error)]
@@ -113,23 +112,6 @@ pub struct EvalSummary {
     pub episodes: usize,
 }
 
-/// Per-stage wall time of a generation, in seconds.
-///
-/// A generation's evaluation and the next generation's training episodes run
-/// as one batch ([`Experiment::step_generation`]); that batch's time is split
-/// between the two by env steps.
-#[derive(Clone, Copy, Debug, Default, PartialEq, Serialize, Deserialize)]
-pub struct StageTimes {
-    /// CMA-ES sampling.
-    pub ask: f64,
-    /// Training episodes (their share of a shared batch).
-    pub episodes: f64,
-    /// CMA-ES update.
-    pub tell: f64,
-    /// Evaluation of the means (its share of a shared batch).
-    pub eval: f64,
-}
-
 /// A training run bound to its run folder.
 pub struct Experiment {
     config: RunConfig,
@@ -172,7 +154,8 @@ pub enum BatchPhase {
 
 /// A batch of episodes of one generation: job `j` runs parameter set
 /// `j / episodes_per_set`, episode `j % episodes_per_set`, with the seed
-/// [`train_episode_seed`] (training) or [`eval_episode_seed`] (evaluation).
+/// [`fgrl_ipc::seeds::train_episode_seed`] (training) or
+/// [`fgrl_ipc::seeds::eval_episode_seed`] (evaluation).
 pub struct EpisodeBatch<'a> {
     /// Generation index.
     pub generation: u64,
@@ -805,20 +788,6 @@ fn steps_of(results: &[EpisodeResult]) -> u64 {
 
 fn mean(x: &[f64]) -> f64 {
     x.iter().sum::<f64>() / x.len().max(1) as f64
-}
-
-/// The median of `values` (sorted in place; NaN when empty).
-pub fn median(values: &mut [f64]) -> f64 {
-    values.sort_by(f64::total_cmp);
-    median_sorted(values)
-}
-
-fn median_sorted(x: &[f64]) -> f64 {
-    match x.len() {
-        0 => f64::NAN,
-        n if n % 2 == 1 => x[n / 2],
-        n => 0.5 * (x[n / 2 - 1] + x[n / 2]),
-    }
 }
 
 /// Loads `best.json` of a run folder.

@@ -26,8 +26,9 @@ use std::path::{Path, PathBuf};
 use serde_json::{json, Value};
 
 use crate::config::RunConfig;
-use crate::rollout::{mix_seed, Slot, StepView};
+use crate::rollout::{Slot, StepView};
 use crate::train::{build_parts, files, load_best, TrainError};
+use fgrl_ipc::seeds::mix_seed;
 
 /// Format name in the header line.
 pub const FORMAT: &str = "fgrl-trajectory";

@@ -196,7 +196,7 @@ fn launch(id: &str, sets: &[String], out: &Path) -> Proc {
     c.args(["--quiet", "--run-id", id, "--out"]).arg(out);
     let mut p = Proc::spawn(c, &format!("fgrl launch (run {id})"));
     let t0 = Instant::now();
-    while fgrl_runtime::ipc::count_nodes(id).unwrap().0 == 0 {
+    while fgrl_ipc::count_nodes(id).unwrap().0 == 0 {
         assert!(p.running(), "{} ended:\n{}", p.what, p.stderr());
         assert!(t0.elapsed() < DEADLINE, "{}: no process came up", p.what);
         std::thread::sleep(Duration::from_millis(10));
@@ -302,10 +302,7 @@ fn a_simulator_of_another_protocol_version_is_refused_in_words() {
     assert_eq!(st.code(), Some(2), "{err}");
     assert!(
         err.contains("version 1")
-            && err.contains(&format!(
-                "version {}",
-                fgrl_runtime::ipc::protocol::PROTOCOL_VERSION
-            )),
+            && err.contains(&format!("version {}", fgrl_ipc::protocol::PROTOCOL_VERSION)),
         "the message names both versions: {err}"
     );
     // The run still waits for a simulator; Ctrl-C stops it cleanly.

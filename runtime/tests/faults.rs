@@ -194,7 +194,7 @@ fn assert_no_leftovers(run_id: &str) {
         }
     }
     assert!(left.is_empty(), "left behind: {left:?}");
-    assert_eq!(fgrl_runtime::ipc::count_nodes(run_id).unwrap(), (0, 0));
+    assert_eq!(fgrl_ipc::count_nodes(run_id).unwrap(), (0, 0));
 }
 
 /// Episodes the policy said it would run again after losing a simulator.

@@ -172,7 +172,7 @@ fn leftovers_of_a_killed_run_are_cleaned_by_the_next() {
     let mut seen = false;
     for _ in 0..100 {
         std::thread::sleep(Duration::from_millis(50));
-        if fgrl_runtime::ipc::count_nodes(&run_id).unwrap().0 == 1 {
+        if fgrl_ipc::count_nodes(&run_id).unwrap().0 == 1 {
             seen = true;
             break;
         }
@@ -181,7 +181,7 @@ fn leftovers_of_a_killed_run_are_cleaned_by_the_next() {
     sim.kill().unwrap();
     sim.wait().unwrap();
     assert_eq!(
-        fgrl_runtime::ipc::count_nodes(&run_id).unwrap(),
+        fgrl_ipc::count_nodes(&run_id).unwrap(),
         (0, 1),
         "one dead node"
     );
@@ -201,5 +201,5 @@ fn leftovers_of_a_killed_run_are_cleaned_by_the_next() {
     .unwrap();
     ok(o, "launch after a killed run");
     assert!(tmp.path().join("r/best.json").exists());
-    assert_eq!(fgrl_runtime::ipc::count_nodes(&run_id).unwrap(), (0, 0));
+    assert_eq!(fgrl_ipc::count_nodes(&run_id).unwrap(), (0, 0));
 }

@@ -68,7 +68,7 @@ fn walker_launch_trains_like_train_and_profiles_every_hop() {
     for n in names {
         let p = l.join("profile").join(format!("{n}.json"));
         let v: Value = serde_json::from_str(&std::fs::read_to_string(&p).unwrap()).unwrap();
-        assert_eq!(v["format"], fgrl_runtime::profile::FORMAT, "{n}");
+        assert_eq!(v["format"], fgrl_ipc::profiler::FORMAT, "{n}");
         assert!(!v["hops"].as_object().unwrap().is_empty(), "{n}: no hops");
     }
     let profiles = fgrl_runtime::profile::load_dir(&l).unwrap();
@@ -78,7 +78,7 @@ fn walker_launch_trains_like_train_and_profiles_every_hop() {
     let o = Command::new(FGRL).arg("profile").arg(&l).output().unwrap();
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     let table = String::from_utf8_lossy(&o.stdout);
-    for hop in fgrl_runtime::profile::HOPS {
+    for hop in fgrl_ipc::profiler::HOPS {
         let row = table
             .lines()
             .find(|r| r.starts_with(hop.name()))
@@ -122,7 +122,7 @@ fn walker_launch_trains_like_train_and_profiles_every_hop() {
 #[test]
 fn launch_configs_are_their_in_process_configs_plus_a_process_graph() {
     use fgrl_runtime::config::RunConfig;
-    use fgrl_runtime::ipc::graph::ProcessGraph;
+    use fgrl_runtime::processes::ProcessGraph;
     for (launch, plain) in [
         ("launch/walker-fgnn.toml", "walker.toml"),
         ("launch/clustering-fgnn.toml", "clustering/fgnn.toml"),

@@ -22,7 +22,7 @@ use std::process::{Command, Stdio};
 use std::sync::{Mutex, OnceLock};
 use std::time::{Duration, Instant};
 
-use fgrl_runtime::ipc::protocol::{LAYOUT_FINGERPRINT, PROTOCOL_VERSION};
+use fgrl_ipc::protocol::{LAYOUT_FINGERPRINT, PROTOCOL_VERSION};
 
 const FGRL: &str = env!("CARGO_BIN_EXE_fgrl");
 
@@ -443,7 +443,7 @@ fn wrong_simulators_are_refused_in_words_and_batches_serve_a_run() {
     assert!(ok, "probe run failed:\n{err}");
     let version = format!(
         "probe: refused as expected (ProtocolVersionMismatch): simulator \"probe-version\" speaks fgrl protocol version {}",
-        fgrl_runtime::ipc::protocol::PROTOCOL_VERSION + 1
+        fgrl_ipc::protocol::PROTOCOL_VERSION + 1
     );
     for want in [
         "probe: refused as expected (Refused): simulator \"probe-sizes\" declares 7 nodes × 19 observation values",

@@ -1,7 +1,7 @@
 """The simulator side of fgrl's protocol: join a run, then answer every action
 batch of the policy with one observation batch for all slots.
 
-The same exchange as ``runtime/src/sim_client.rs``:
+The same exchange as ``runtime/ipc/src/client.rs``:
 
 1. open an iceoryx2 node in the run (prefix ``fgrl_<run id>_``, node name
    ``sim<seat>-<nonce>`` when started by ``fgrl launch``, else

@@ -1,7 +1,7 @@
 """The wire protocol of fgrl's multi-process runtime, mirrored with ctypes.
 
 Every type here has the size, alignment and field offsets of its ``#[repr(C)]``
-twin in ``runtime/src/ipc/protocol.rs`` and the same iceoryx2 type name
+twin in ``runtime/ipc/src/protocol.rs`` and the same iceoryx2 type name
 (``fgrl.*``, returned by the ``type_name()`` static method the iceoryx2 Python
 bindings look for). iceoryx2 compares type name, size and alignment when a
 port opens a service; on top of that every header carries

@@ -1,4 +1,4 @@
-"""The ctypes mirror of runtime/src/ipc/protocol.rs: sizes, names, fingerprint."""
+"""The ctypes mirror of runtime/ipc/src/protocol.rs: sizes, names, fingerprint."""
 
 import ctypes
 import os

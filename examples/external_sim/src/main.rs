@@ -4,7 +4,7 @@
 //!
 //! It implements [`fgrl_sim::Env`] and leaves the protocol (join handshake,
 //! sessions, rejoining a restarted policy) to
-//! [`fgrl_runtime::sim_client::serve`]; `docs/protocol.md` describes the same
+//! [`fgrl_ipc::client::serve`]; `docs/protocol.md` describes the same
 //! exchange for simulators written in other languages.
 //!
 //! Exit codes: 0 the run is over (or `--exit-after-steps` was reached),
@@ -16,10 +16,10 @@ use std::sync::atomic::AtomicU64;
 use std::sync::Arc;
 
 use clap::Parser;
-use fgrl_runtime::external::AgentDecl;
-use fgrl_runtime::ipc::protocol::{MAX_SLOTS, PROTOCOL_VERSION};
-use fgrl_runtime::profile::Profiler;
-use fgrl_runtime::sim_client::{serve, ClientError, ClientOptions};
+use fgrl_ipc::agent::AgentDecl;
+use fgrl_ipc::client::{serve, ClientError, ClientOptions};
+use fgrl_ipc::profiler::Profiler;
+use fgrl_ipc::protocol::{MAX_SLOTS, PROTOCOL_VERSION};
 use fgrl_sim::Env;
 
 use rendezvous::{ExitAfter, Rendezvous};

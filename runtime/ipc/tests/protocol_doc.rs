@@ -1,4 +1,4 @@
-//! `docs/protocol.md` against the wire types of `runtime/src/ipc/protocol.rs`:
+//! `docs/protocol.md` against the wire types of `runtime/ipc/src/protocol.rs`:
 //! every layout table (field order, offsets, sizes, type names, struct size
 //! and alignment), the constants, and the sizes in its C header, so that the
 //! document an external simulator is written from cannot drift from the code.
@@ -6,7 +6,7 @@
 use std::collections::BTreeMap;
 use std::path::Path;
 
-use fgrl_runtime::ipc::protocol::*;
+use fgrl_ipc::protocol::*;
 use iceoryx2::prelude::ZeroCopySend;
 
 /// One type as the code defines it: iceoryx2 name, size, alignment, fields.
@@ -53,7 +53,7 @@ fn code() -> Vec<Layout> {
 }
 
 fn doc() -> String {
-    let p = Path::new(env!("CARGO_MANIFEST_DIR")).join("../docs/protocol.md");
+    let p = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../docs/protocol.md");
     std::fs::read_to_string(&p).unwrap_or_else(|e| panic!("{}: {e}", p.display()))
 }
 

@@ -26,10 +26,10 @@ use std::time::{Duration, Instant};
 
 use anyhow::{bail, Context};
 
-use crate::bench::{BenchLog, ClusteringBench};
-use crate::bench_runtime::{fgrl_command, metrics_column};
+use super::runtime::{fgrl_command, metrics_column};
+use super::suite::{BenchLog, ClusteringBench};
+use crate::metrics::median;
 use crate::metrics::without_timing;
-use crate::train::median;
 
 /// Simulator kills timed.
 pub const SIM_KILLS: usize = 6;

@@ -1,93 +1,18 @@
-//! `fgrl bench SUITE`: throughput and latency figures as JSON lines,
-//! `{"bench": NAME, "value": X, "unit": U}`, printed and appended to a file.
-//! Figures that matter are ratios measured in one run (the machines are shared).
+//! The clustering and CMA-ES suites: FGNN graph clustering throughput per
+//! CPU second, the per-stage split of whole generations, CMA-ES timings.
 
-use std::io::Write;
-use std::path::Path;
 use std::sync::atomic::AtomicBool;
 use std::time::Instant;
 
-use serde_json::json;
-
+use fgrl_ipc::seeds::mix_seed;
 use fgrl_trainer::cmaes::{CmaConfig, CmaEs, CovarianceModel};
 
+use super::suite::{BenchLog, ClusteringBench};
 use crate::config::RunConfig;
-use crate::rollout::{mix_seed, Slot};
+use crate::rollout::Slot;
 use crate::train::{build_parts, Experiment};
 
-/// Collects bench records, prints each as it comes and writes them all at the end.
-pub struct BenchLog {
-    lines: Vec<String>,
-}
-
-impl BenchLog {
-    fn new() -> Self {
-        BenchLog { lines: Vec::new() }
-    }
-    /// Records one figure.
-    pub fn record(&mut self, bench: &str, value: f64, unit: &str) {
-        let v = if value.is_finite() {
-            json!(value)
-        } else {
-            json!(null)
-        };
-        let line = json!({"bench": bench, "value": v, "unit": unit}).to_string();
-        println!("{line}");
-        let _ = std::io::stdout().flush();
-        self.lines.push(line);
-    }
-    /// Records a figure that was not measured, with the reason.
-    pub fn skipped(&mut self, bench: &str, unit: &str, reason: &str) {
-        let line =
-            json!({"bench": bench, "value": null, "unit": unit, "skipped": reason}).to_string();
-        println!("{line}");
-        self.lines.push(line);
-    }
-    fn write(&self, path: &Path) -> std::io::Result<()> {
-        if let Some(p) = path.parent() {
-            std::fs::create_dir_all(p)?;
-        }
-        std::fs::write(path, self.lines.join("\n") + "\n")
-    }
-}
-
-/// Options of the clustering suite.
-pub struct ClusteringBench<'a> {
-    /// The run config to measure (FGNN clustering).
-    pub config: &'a Path,
-    /// Generations to time for the per-stage split.
-    pub generations: u64,
-    /// Seconds per throughput measurement.
-    pub seconds: f64,
-    /// Largest dimension for full-covariance CMA-ES timings.
-    pub full_max_dim: usize,
-    /// Where to write the JSON lines.
-    pub out: &'a Path,
-}
-
-/// Runs a suite by name.
-pub fn run_suite(name: &str, opts: &ClusteringBench) -> anyhow::Result<()> {
-    let mut log = BenchLog::new();
-    match name {
-        "clustering" => {
-            clustering_throughput(opts, &mut log)?;
-            clustering_generations(opts, &mut log)?;
-            cmaes_suite(opts, &mut log)?;
-        }
-        "cmaes" => cmaes_suite(opts, &mut log)?,
-        "mujoco" => crate::bench_mujoco::mujoco_suite(opts, &mut log)?,
-        "runtime" => crate::bench_runtime::runtime_suite(opts, &mut log)?,
-        "faults" => crate::bench_faults::faults_suite(opts, &mut log)?,
-        other => anyhow::bail!(
-            "unknown bench suite `{other}` (known: clustering, cmaes, mujoco, runtime, faults)"
-        ),
-    }
-    log.write(opts.out)?;
-    eprintln!("bench: wrote {}", opts.out.display());
-    Ok(())
-}
-
-fn clustering_throughput(opts: &ClusteringBench, log: &mut BenchLog) -> anyhow::Result<()> {
+pub fn clustering_throughput(opts: &ClusteringBench, log: &mut BenchLog) -> anyhow::Result<()> {
     let config = RunConfig::load(opts.config, &[])?;
     let (proto, policy) = build_parts(&config)?;
     let means = crate::train::initial_means(&config, &policy)?;
@@ -153,7 +78,7 @@ fn clustering_throughput(opts: &ClusteringBench, log: &mut BenchLog) -> anyhow::
     Ok(())
 }
 
-fn clustering_generations(opts: &ClusteringBench, log: &mut BenchLog) -> anyhow::Result<()> {
+pub fn clustering_generations(opts: &ClusteringBench, log: &mut BenchLog) -> anyhow::Result<()> {
     let mut config = RunConfig::load(opts.config, &[])?;
     config.run.generations = Some(opts.generations);
     config.run.max_env_steps = None;
@@ -163,7 +88,7 @@ fn clustering_generations(opts: &ClusteringBench, log: &mut BenchLog) -> anyhow:
     let mut recs = Vec::new();
     exp.run(&stop, |r| recs.push(r.clone()))?;
     let med = |f: &dyn Fn(&crate::metrics::GenerationRecord) -> f64| {
-        crate::train::median(&mut recs.iter().map(f).collect::<Vec<f64>>())
+        crate::metrics::median(&mut recs.iter().map(f).collect::<Vec<f64>>())
     };
     let total = med(&|r| r.wall_seconds);
     log.record("clustering.fgnn.generation_seconds.median", total, "s");
@@ -200,7 +125,7 @@ fn clustering_generations(opts: &ClusteringBench, log: &mut BenchLog) -> anyhow:
     Ok(())
 }
 
-fn cmaes_suite(opts: &ClusteringBench, log: &mut BenchLog) -> anyhow::Result<()> {
+pub fn cmaes_suite(opts: &ClusteringBench, log: &mut BenchLog) -> anyhow::Result<()> {
     for &n in &[2733usize, 5519, 12700] {
         for (model, tag) in [
             (CovarianceModel::Separable, "separable"),
@@ -248,7 +173,7 @@ fn cmaes_suite(opts: &ClusteringBench, log: &mut BenchLog) -> anyhow::Result<()>
             }
             log.record(
                 &format!("{name}.median"),
-                crate::train::median(&mut times),
+                crate::metrics::median(&mut times),
                 "s",
             );
             log.record(&format!("{name}.worst"), *times.last().unwrap(), "s");

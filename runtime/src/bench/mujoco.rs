@@ -27,7 +27,7 @@
 //! `--config DIR` measures `DIR/{walker,humanoid,cheetah,hopper}.toml` (the
 //! default, `configs`); `--config FILE` one MuJoCo run config.
 
-use crate::bench::{BenchLog, ClusteringBench};
+use super::suite::{BenchLog, ClusteringBench};
 
 /// The run configs measured when `--config` is a folder.
 pub const SUITE_CONFIGS: [&str; 4] = ["walker", "humanoid", "cheetah", "hopper"];
@@ -60,10 +60,11 @@ mod imp {
     use fgrl_sim::Env;
 
     use super::{REPEATS, SUITE_CONFIGS};
-    use crate::bench::{BenchLog, ClusteringBench};
+    use crate::bench::suite::{BenchLog, ClusteringBench};
     use crate::config::{EnvConfig, RunConfig};
-    use crate::rollout::{mix_seed, EnvPrototype, Slot};
+    use crate::rollout::{EnvPrototype, Slot};
     use crate::train::build_parts;
+    use fgrl_ipc::seeds::mix_seed;
 
     /// Reference training inner loop, Walker-7 FGNN, one core (steps/s).
     const REFERENCE_TRAIN_WALKER: f64 = 340.0;

@@ -4,7 +4,7 @@
 //!   between this process and a peer (the same executable started as the
 //!   hidden `fgrl bench-peer`), each way one publish-subscribe sample plus
 //!   one event notification, the receiver blocked in [`Waiter`]'s `poll`:
-//!   the data plane's [`Sender`](crate::ipc::Sender) / [`Receiver`](crate::ipc::Receiver) /
+//!   the data plane's [`Sender`](fgrl_ipc::Sender) / [`Receiver`](fgrl_ipc::Receiver) /
 //!   [`Waiter`] and nothing else.
 //! * `runtime.sim_policy_sim_us.{p50,p99}`: the simulator → policy →
 //!   simulator round trip inside a short `fgrl launch` of the config
@@ -41,10 +41,11 @@ use std::time::Duration;
 use anyhow::{bail, Context};
 use hdrhistogram::Histogram;
 
-use crate::bench::{BenchLog, ClusteringBench};
-use crate::ipc::protocol::now_ns;
-use crate::ipc::{RunNode, Waiter, Wake, LIVENESS_TICK};
-use crate::profile::{self, Hop};
+use super::suite::{BenchLog, ClusteringBench};
+use crate::profile;
+use fgrl_ipc::profiler::Hop;
+use fgrl_ipc::protocol::now_ns;
+use fgrl_ipc::{RunNode, Waiter, Wake, LIVENESS_TICK};
 
 /// Payload of one ping or pong, bytes.
 pub const PAYLOAD: usize = 1024;
@@ -110,7 +111,7 @@ pub fn runtime_suite(opts: &ClusteringBench, log: &mut BenchLog) -> anyhow::Resu
         .zip(&train_sps)
         .map(|(l, t)| l / t)
         .collect();
-    let ratio_median = crate::train::median(&mut ratios); // sorts them
+    let ratio_median = crate::metrics::median(&mut ratios); // sorts them
     let profiles = profile::load_dir(&tmp.path().join("launch0"))?;
     let rt = profile::summarize(&profile::merged(&profiles, Hop::RoundTrip, Some("sim")));
     log.record("runtime.sim_policy_sim_us.p50", rt.p50, "us");
@@ -479,7 +480,7 @@ pub fn raw_ping_pong(rounds: usize) -> anyhow::Result<Histogram<u64>> {
     let result = (|| -> anyhow::Result<Histogram<u64>> {
         ping_tx.wait_connected(&node, Duration::from_secs(30))?;
         let waiter = Waiter::new()?;
-        let mut hist = Histogram::new_with_bounds(1, profile::MAX_NS, 3)?;
+        let mut hist = Histogram::new_with_bounds(1, fgrl_ipc::profiler::MAX_NS, 3)?;
         for i in 0..(WARMUP + rounds) as u64 {
             let t0 = now_ns();
             ping_tx.send(PAYLOAD, |p| {

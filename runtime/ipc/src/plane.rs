@@ -1,7 +1,5 @@
 //! The shared-memory data plane of the multi-process runtime (iceoryx2 0.10).
 //!
-//! * [`protocol`]: the payload types, the wire protocol.
-//! * [`graph`]: the `[processes]` table of a run config.
 //! * [`RunNode`]: one process's iceoryx2 node inside one run. Every run has
 //!   its own iceoryx2 prefix (`fgrl_<run id>_`) *and* its own service names
 //!   (`fgrl/<run id>/<channel>`), so two runs on one machine never see each
@@ -13,9 +11,6 @@
 //!   on the event's listener (never spinning).
 //! * [`Waiter`]: one `poll` over a process's listeners with a liveness tick;
 //!   SIGINT and SIGTERM end a blocked wait with [`IpcError::Stopped`].
-
-pub mod graph;
-pub mod protocol;
 
 use std::fmt::Debug;
 use std::time::{Duration, Instant};

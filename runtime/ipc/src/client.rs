@@ -1,7 +1,7 @@
 //! The simulator side of the protocol, for any process that hosts
 //! environments: `fgrl sim` (started by `fgrl launch`) and simulators started
 //! by hand, in Rust, that implement [`fgrl_sim::Env`] (see
-//! `examples/external_sim`). `docs/protocol.md` describes the same exchange
+//! `examples/external_sim`, which depends on this crate and `fgrl-sim` only). `docs/protocol.md` describes the same exchange
 //! for other languages.
 //!
 //! [`serve`] joins a run by its id (declaring the agent), then answers every
@@ -14,31 +14,14 @@ use std::time::{Duration, Instant};
 
 use fgrl_sim::{Env, EpisodeStats, StepOutcome};
 
-use crate::external::AgentDecl;
-use crate::ipc::protocol::{
-    check_peer, control, flags, get_name, join_flags, join_status, now_ns, random_id,
-    session_channel, slot_kind, ActHeader, JoinReply, JoinRequest, ObsHeader, SlotReport, ANY_SEAT,
-    JOIN_PORTS, MAX_SLOTS, PROTOCOL_VERSION,
-};
-use crate::ipc::{IpcError, Ports, RunNode, Waiter, Wake, LIVENESS_TICK};
-use crate::profile::{Hop, Profiler};
-
-/// Channel a simulator asks to join on.
-pub const JOIN_CHANNEL: &str = "join";
-/// Channel the policy answers on.
-pub const REPLY_CHANNEL: &str = "join/reply";
-/// How often a join request is repeated until answered.
-pub const JOIN_RESEND: Duration = Duration::from_millis(250);
-
-/// Ports of the `join` channel (many simulators, one policy).
-pub const JOIN_CHANNEL_PORTS: Ports = Ports {
-    senders: JOIN_PORTS,
-    receivers: 1,
-};
-/// Ports of the `join/reply` channel (one policy, many simulators).
-pub const REPLY_CHANNEL_PORTS: Ports = Ports {
-    senders: 1,
-    receivers: JOIN_PORTS,
+use crate::agent::AgentDecl;
+use crate::channels::{self, JOIN_CHANNEL_PORTS, JOIN_RESEND, REPLY_CHANNEL_PORTS};
+use crate::plane::{IpcError, Receiver, RunNode, Sender, Waiter, Wake, LIVENESS_TICK};
+use crate::profiler::{Hop, Profiler};
+use crate::protocol::{
+    check_peer, control, flags, get_name, join_flags, join_status, now_ns, random_id, slot_kind,
+    ActHeader, JoinReply, JoinRequest, ObsHeader, SlotReport, ANY_SEAT, MAX_SLOTS,
+    PROTOCOL_VERSION,
 };
 
 /// How a simulator joins.
@@ -159,8 +142,8 @@ pub fn serve(
         _ => format!("ext-{nonce:016x}"),
     };
     let node = RunNode::open(run_id, &node_name)?;
-    let join_tx = node.sender_with::<u32, JoinRequest>(JOIN_CHANNEL, 256, JOIN_CHANNEL_PORTS)?;
-    let reply_rx = node.receiver_with::<u8, JoinReply>(REPLY_CHANNEL, REPLY_CHANNEL_PORTS)?;
+    let join_tx = node.sender_with::<u32, JoinRequest>(channels::JOIN, 256, JOIN_CHANNEL_PORTS)?;
+    let reply_rx = node.receiver_with::<u8, JoinReply>(channels::REPLY, REPLY_CHANNEL_PORTS)?;
     let waiter = Waiter::new()?;
     let mut request = JoinRequest {
         version: opts.protocol_version,
@@ -187,9 +170,10 @@ pub fn serve(
         // Counters are filed under the seat (several simulators started by
         // hand would otherwise share one file name).
         prof.set_id(s.seat as usize);
-        let act_rx = node.receiver::<f32, ActHeader>(&session_channel(s.seat, s.session, "act"))?;
+        let act_rx =
+            node.receiver::<f32, ActHeader>(&channels::session(s.seat, s.session, "act"))?;
         let obs_tx = node.sender::<f32, ObsHeader>(
-            &session_channel(s.seat, s.session, "obs"),
+            &channels::session(s.seat, s.session, "obs"),
             envs.len() * obs_len,
         )?;
         match obs_tx.wait_connected(&node, Duration::from_secs(10)) {
@@ -234,8 +218,8 @@ pub fn serve(
 #[allow(clippy::too_many_arguments)]
 fn join(
     node: &RunNode,
-    join_tx: &crate::ipc::Sender<u32, JoinRequest>,
-    reply_rx: &crate::ipc::Receiver<u8, JoinReply>,
+    join_tx: &Sender<u32, JoinRequest>,
+    reply_rx: &Receiver<u8, JoinReply>,
     waiter: &Waiter,
     request: &JoinRequest,
     edges: &[u32],
@@ -258,7 +242,7 @@ fn join(
                     message,
                 });
             }
-            check_peer(REPLY_CHANNEL, r.version, r.fingerprint).map_err(IpcError::Protocol)?;
+            check_peer(channels::REPLY, r.version, r.fingerprint).map_err(IpcError::Protocol)?;
             if r.max_steps != 0 && request.max_steps != 0 && r.max_steps != request.max_steps {
                 eprintln!(
                     "fgrl simulator {}: run {run_id} limits episodes to {} steps, this simulator to {}; the run's limit is what its figures assume",
@@ -303,8 +287,8 @@ enum SessionEnd {
 #[allow(clippy::too_many_arguments)]
 fn serve_session(
     node: &RunNode,
-    act_rx: &crate::ipc::Receiver<f32, ActHeader>,
-    obs_tx: &crate::ipc::Sender<f32, ObsHeader>,
+    act_rx: &Receiver<f32, ActHeader>,
+    obs_tx: &Sender<f32, ObsHeader>,
     waiter: &Waiter,
     envs: &mut [Box<dyn Env>],
     s: &Session,

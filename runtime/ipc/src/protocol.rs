@@ -23,7 +23,7 @@
 //!
 //! A simulator joins by declaring its agent ([`JoinRequest`]); an accepted
 //! one gets a seat and a session, which name its two channels (see
-//! [`session_channel`]). One sample on a session's `obs` channel carries the
+//! [`crate::channels::session`]). One sample on a session's `obs` channel carries the
 //! observations, rewards and episode flags of *every* slot of that simulator
 //! (one wake-up per policy step, not per slot). Episode seeds are not sent
 //! per job: they are a function of the [`ParamsHeader`]
@@ -34,9 +34,7 @@
 
 use iceoryx2::prelude::ZeroCopySend;
 
-#[cfg(test)]
-use crate::rollout::train_episode_seed;
-use crate::rollout::{batch_episode_seed, eval_episode_seed};
+use crate::seeds::{batch_episode_seed, eval_episode_seed};
 
 /// Version of the protocol; bump on any change of meaning or layout.
 pub const PROTOCOL_VERSION: u32 = 3;
@@ -586,7 +584,7 @@ pub struct JoinReply {
     pub fingerprint: u64,
     /// The request's nonce.
     pub nonce: u64,
-    /// The session: names the simulator's channels (see [`session_channel`]).
+    /// The session: names the simulator's channels (see [`crate::channels::session`]).
     pub session: u64,
     /// The seat given.
     pub seat: u32,
@@ -613,12 +611,6 @@ impl Default for JoinReply {
             max_steps: 0,
         }
     }
-}
-
-/// Name of a session channel (`"obs"` or `"act"`) of a seat:
-/// `sim<seat>/<session as 16 hex digits>/<what>`.
-pub fn session_channel(seat: u32, session: u64, what: &str) -> String {
-    format!("sim{seat}/{session:016x}/{what}")
 }
 
 /// Writes `s` into a zero-padded name field, cut at a character boundary.
@@ -723,6 +715,7 @@ pub const LAYOUT_FINGERPRINT: u64 = {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::seeds::train_episode_seed;
     use iceoryx2::prelude::ZeroCopySend;
 
     #[test]

@@ -20,7 +20,7 @@
 //!
 //! Validated before anything starts; every error names the field.
 
-use super::protocol::MAX_SLOTS;
+use fgrl_ipc::protocol::MAX_SLOTS;
 
 /// Most simulators (launched and external) one run can have.
 pub const MAX_SEATS: usize = 64;

@@ -1,0 +1,39 @@
+//! `fgrl bench SUITE`: throughput and latency figures as JSON lines,
+//! `{"bench": NAME, "value": X, "unit": U}`, printed and appended to a file.
+//! Figures that matter are ratios measured in one run (the machines are shared).
+//!
+//! * [`suite`]: the options and the log every suite gets;
+//! * [`clustering`]: graph clustering throughput and generations, CMA-ES;
+//! * [`mujoco`]: raw physics vs env vs training, per agent;
+//! * [`runtime`]: raw ping-pong vs runtime round trip, launch vs train;
+//! * [`faults`]: detection and recovery times of killed processes.
+
+pub mod clustering;
+pub mod faults;
+pub mod mujoco;
+pub mod runtime;
+pub mod suite;
+
+use suite::{BenchLog, ClusteringBench};
+
+/// Runs a suite by name.
+pub fn run_suite(name: &str, opts: &ClusteringBench) -> anyhow::Result<()> {
+    let mut log = BenchLog::new();
+    match name {
+        "clustering" => {
+            clustering::clustering_throughput(opts, &mut log)?;
+            clustering::clustering_generations(opts, &mut log)?;
+            clustering::cmaes_suite(opts, &mut log)?;
+        }
+        "cmaes" => clustering::cmaes_suite(opts, &mut log)?,
+        "mujoco" => mujoco::mujoco_suite(opts, &mut log)?,
+        "runtime" => runtime::runtime_suite(opts, &mut log)?,
+        "faults" => faults::faults_suite(opts, &mut log)?,
+        other => anyhow::bail!(
+            "unknown bench suite `{other}` (known: clustering, cmaes, mujoco, runtime, faults)"
+        ),
+    }
+    log.write(opts.out)?;
+    eprintln!("bench: wrote {}", opts.out.display());
+    Ok(())
+}
