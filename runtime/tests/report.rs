@@ -254,3 +254,55 @@ fn a_locomotion_run_report_has_returns_beside_the_papers_maximum() {
         "{e}"
     );
 }
+
+/// A sweep of agents with different depths (Walker's three levels, Hopper's
+/// two): the second level's intrinsic reward exists only for Walker, and the
+/// report is written for both (it panicked on the missing column).
+#[test]
+fn a_sweep_of_agents_with_different_depths_is_reported() {
+    let tmp = tempfile::tempdir().unwrap();
+    let sweep = tmp.path().join("sweep");
+    let mut cells = Vec::new();
+    for (name, file, levels) in [("walker", "walker.toml", 3), ("hopper", "hopper.toml", 2)] {
+        let cfg = RunConfig::load(&workspace().join("configs").join(file), &[]).unwrap();
+        let dir = format!("{name}-s1");
+        let top = [100.0, 400.0, 800.0];
+        run_folder(
+            &sweep.join(&dir),
+            &cfg,
+            &metrics(levels, &[f64::NAN; 3], &[f64::NAN; 3], &top, 10_000),
+        );
+        cells.push(CellEntry {
+            name: dir.clone(),
+            group: name.into(),
+            dir,
+            variant: Some(name.into()),
+            values: vec![],
+            seed: 1,
+            status: CellStatus::Running,
+            generations_done: 3,
+            env_steps_done: 30_000,
+            seconds: 1.0,
+            error: None,
+        });
+    }
+    let index = SweepIndex {
+        name: "depths".into(),
+        reference: Some("mujoco".into()),
+        axes: vec![],
+        cells,
+    };
+    std::fs::write(
+        sweep.join("index.json"),
+        serde_json::to_vec(&index).unwrap(),
+    )
+    .unwrap();
+    let out = report(&sweep).unwrap();
+    let table = std::fs::read_to_string(out.dir.join("table.md")).unwrap();
+    assert!(
+        table.contains("walker") && table.contains("hopper"),
+        "{table}"
+    );
+    let svg = std::fs::read_to_string(out.dir.join("return_vs_steps.svg")).unwrap();
+    assert!(!svg.is_empty());
+}

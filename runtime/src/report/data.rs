@@ -343,8 +343,9 @@ pub fn band_by_steps(
                 if x > last && !*hold {
                     return None;
                 }
+                // A run without this column (a level it does not have) has no value.
                 let i = steps.partition_point(|&s| s <= x);
-                (i > 0).then(|| ys[i - 1])
+                i.checked_sub(1).and_then(|i| ys.get(i).copied())
             })
             .filter(|y| y.is_finite())
             .collect();
