@@ -34,13 +34,12 @@ use serde::{Deserialize, Serialize};
 /// Errors of hierarchy construction; each names the file and the node.
 #[derive(Debug, thiserror::Error)]
 pub enum HierarchyError {
+    /// The file does not exist.
+    #[error("hierarchy file {file} does not exist")]
+    Missing { file: String },
     /// The file could not be read.
-    #[error("cannot read hierarchy file {file}: {source}")]
-    Io {
-        file: String,
-        #[source]
-        source: std::io::Error,
-    },
+    #[error("cannot read hierarchy file {file}: {cause}")]
+    Io { file: String, cause: std::io::Error },
     /// The file is not valid TOML of the expected shape.
     #[error("hierarchy file {file}: {message}")]
     Parse { file: String, message: String },
@@ -143,9 +142,15 @@ impl Hierarchy {
     /// Reads and validates a hierarchy file over the given workers (the environment's node names).
     pub fn from_file(path: &Path, worker_names: &[String]) -> Result<Self, HierarchyError> {
         let file = path.display().to_string();
-        let text = std::fs::read_to_string(path).map_err(|source| HierarchyError::Io {
-            file: file.clone(),
-            source,
+        let text = std::fs::read_to_string(path).map_err(|cause| {
+            if cause.kind() == std::io::ErrorKind::NotFound {
+                HierarchyError::Missing { file: file.clone() }
+            } else {
+                HierarchyError::Io {
+                    file: file.clone(),
+                    cause,
+                }
+            }
         })?;
         Self::from_toml_str(&text, &file, worker_names)
     }

@@ -14,7 +14,6 @@ use crate::exit;
 use crate::launch::{launch, LaunchPlan};
 use crate::metrics::GenerationRecord;
 use crate::roles::{run_policy, run_sim, run_trainer, TrainerStart};
-use crate::train::files;
 
 /// `fgrl launch`.
 #[derive(clap::Args, Debug)]
@@ -218,7 +217,7 @@ pub fn launch_cmd(a: LaunchArgs) -> Result<i32> {
         set.push(format!("run.seed={s}"));
     }
     let (config_path, run_dir, resume) = match (&a.resume, &a.config) {
-        (Some(dir), _) => (dir.join(files::CONFIG), dir.clone(), true),
+        (Some(dir), _) => (crate::train::run_folder_config(dir)?, dir.clone(), true),
         (None, Some(c)) => (c.clone(), PathBuf::new(), false),
         (None, None) => anyhow::bail!("fgrl launch needs CONFIG or --resume RUN_DIR"),
     };

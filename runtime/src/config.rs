@@ -14,13 +14,12 @@ use fgrl_trainer::OptimizerConfig;
 /// Errors of configuration loading.
 #[derive(Debug, thiserror::Error)]
 pub enum ConfigError {
+    /// The file does not exist.
+    #[error("config file {path} does not exist")]
+    Missing { path: String },
     /// The file could not be read.
-    #[error("cannot read config {path}: {source}")]
-    Io {
-        path: String,
-        #[source]
-        source: std::io::Error,
-    },
+    #[error("cannot read config {path}: {cause}")]
+    Io { path: String, cause: std::io::Error },
     /// The file or an override is not valid.
     #[error("config {path}: {message}")]
     Invalid { path: String, message: String },
@@ -163,9 +162,13 @@ impl RunConfig {
     /// Loads a config file and applies `key=value` overrides (dotted keys, TOML values;
     /// a value that is not valid TOML is taken as a string).
     pub fn load(path: &Path, overrides: &[String]) -> Result<Self, ConfigError> {
-        let text = std::fs::read_to_string(path).map_err(|source| ConfigError::Io {
-            path: path.display().to_string(),
-            source,
+        let text = std::fs::read_to_string(path).map_err(|cause| {
+            let path = path.display().to_string();
+            if cause.kind() == std::io::ErrorKind::NotFound {
+                ConfigError::Missing { path }
+            } else {
+                ConfigError::Io { path, cause }
+            }
         })?;
         Self::from_toml_str(&text, &path.display().to_string(), overrides, path.parent())
     }

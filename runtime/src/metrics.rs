@@ -218,13 +218,12 @@ pub struct MetricsTable {
 #[derive(Debug, thiserror::Error)]
 pub enum MetricsReadError {
     /// The file could not be read.
-    #[error("cannot read {path}: {source}")]
+    #[error("cannot read {path}: {cause}")]
     Io {
         /// The file.
         path: String,
         /// Why.
-        #[source]
-        source: std::io::Error,
+        cause: std::io::Error,
     },
     /// A line is not a row of numbers under the header.
     #[error("{path}: line {line}: {message}")]
@@ -241,9 +240,9 @@ pub enum MetricsReadError {
 impl MetricsTable {
     /// Reads a metrics file.
     pub fn read(path: &Path) -> Result<Self, MetricsReadError> {
-        let text = std::fs::read_to_string(path).map_err(|source| MetricsReadError::Io {
+        let text = std::fs::read_to_string(path).map_err(|cause| MetricsReadError::Io {
             path: path.display().to_string(),
-            source,
+            cause,
         })?;
         Self::parse(&text, &path.display().to_string())
     }

@@ -43,15 +43,79 @@ pub enum TrainError {
     /// The config could not be read.
     #[error(transparent)]
     Config(#[from] crate::config::ConfigError),
+    /// A folder given as a run folder holds no run.
+    #[error("{} is not a run folder (no config.toml); run folders are made by `fgrl train` and `fgrl launch`", .0.display())]
+    NotARunFolder(PathBuf),
     /// Run-folder IO failed.
     #[error("{path}: {message}")]
     RunDir { path: String, message: String },
+    /// An episode returned a NaN or infinite return; nothing was told to
+    /// the optimisers (a restart would replay the same episode).
+    #[error("generation {generation}: the {phase} episode {episode} of parameter set {set} returned {value} at level {level}; a non-finite return cannot be ranked, so the run was stopped before the update (its checkpoint, of the last generation completed, is intact); look for a NaN or infinite reward or observation in the environment")]
+    NonFinite {
+        generation: u64,
+        phase: &'static str,
+        set: usize,
+        episode: usize,
+        level: usize,
+        value: f64,
+    },
     /// The episode runner stopped on a termination signal.
     #[error("stopped by a signal")]
     Interrupted,
     /// The episode runner (another process) failed.
     #[error("episode runner: {0}")]
     Runner(String),
+}
+
+impl TrainError {
+    /// True when running the same again cannot help: the config, the set-up
+    /// or the run folder is wrong, or the episodes or the optimiser produced
+    /// a value that a replay would produce again.
+    pub fn is_fatal(&self) -> bool {
+        matches!(
+            self,
+            TrainError::Setup(_)
+                | TrainError::Config(_)
+                | TrainError::NotARunFolder(_)
+                | TrainError::NonFinite { .. }
+                | TrainError::Trainer(_)
+        )
+    }
+}
+
+/// Fails with [`TrainError::NonFinite`] at the first return of `results`
+/// that is NaN or infinite: such a return cannot be ranked, and CMA-ES told
+/// it would corrupt its update. Checked before anything is told or written,
+/// so the run's checkpoint stays that of the last generation completed.
+pub fn check_finite(batch: &EpisodeBatch, results: &[EpisodeResult]) -> Result<(), TrainError> {
+    for (j, r) in results.iter().enumerate() {
+        if let Some((level, &value)) = r.returns.iter().enumerate().find(|(_, v)| !v.is_finite()) {
+            return Err(TrainError::NonFinite {
+                generation: batch.generation,
+                phase: match batch.phase {
+                    BatchPhase::Train => "training",
+                    BatchPhase::Eval => "evaluation",
+                },
+                set: j / batch.episodes_per_set.max(1),
+                episode: j % batch.episodes_per_set.max(1),
+                level,
+                value,
+            });
+        }
+    }
+    Ok(())
+}
+
+/// The config file of a run folder, after checking that the folder holds a
+/// run ([`TrainError::NotARunFolder`] otherwise).
+pub fn run_folder_config(run_dir: &Path) -> Result<PathBuf, TrainError> {
+    let path = run_dir.join(files::CONFIG);
+    if path.is_file() {
+        Ok(path)
+    } else {
+        Err(TrainError::NotARunFolder(run_dir.to_path_buf()))
+    }
 }
 
 fn run_dir_err(path: &Path, e: impl std::fmt::Display) -> TrainError {
@@ -255,6 +319,11 @@ fn thread_pool(threads: usize) -> Result<rayon::ThreadPool, SetupError> {
 
 impl Experiment {
     /// Starts a new run in `run_dir` (created; must not hold a run already).
+    ///
+    /// Everything that can fail without touching the disk (the environment,
+    /// the model, the optimisers) is built first; when a later step fails, a
+    /// folder this call created is removed again, so a failed start leaves
+    /// no empty run folder behind.
     pub fn create(config: RunConfig, run_dir: &Path) -> Result<Self, TrainError> {
         if run_dir.join(files::CHECKPOINT).exists() || run_dir.join(files::METRICS).exists() {
             return Err(run_dir_err(
@@ -262,17 +331,33 @@ impl Experiment {
                 "already holds a run; use `fgrl resume` or another --out",
             ));
         }
-        std::fs::create_dir_all(run_dir).map_err(|e| run_dir_err(run_dir, e))?;
         let (proto, policy) = build_parts(&config)?;
         let trainer = PopulationTrainer::new(
             config.optimizer.clone(),
             policy.param_counts(),
             config.run.seed,
         )?;
+        let pool = thread_pool(config.run.threads)?;
+        let existed = run_dir.exists();
+        std::fs::create_dir_all(run_dir).map_err(|e| run_dir_err(run_dir, e))?;
+        let made = Self::create_in(config, run_dir, proto, policy, trainer, pool);
+        if made.is_err() && !existed {
+            let _ = std::fs::remove_dir_all(run_dir);
+        }
+        made
+    }
+
+    fn create_in(
+        config: RunConfig,
+        run_dir: &Path,
+        proto: EnvPrototype,
+        policy: Policy,
+        trainer: PopulationTrainer,
+        pool: rayon::ThreadPool,
+    ) -> Result<Self, TrainError> {
         write_atomic(&run_dir.join(files::CONFIG), config.to_toml().as_bytes())?;
         let metrics = MetricsCsv::create(&run_dir.join(files::METRICS), policy.num_levels())
             .map_err(|e| run_dir_err(&run_dir.join(files::METRICS), e))?;
-        let pool = thread_pool(config.run.threads)?;
         let mut exp = Experiment {
             checkpointer: FileCheckpointer::new(run_dir.join(files::CHECKPOINT)),
             run_dir: run_dir.to_path_buf(),
@@ -310,7 +395,7 @@ impl Experiment {
         generations: Option<u64>,
         max_env_steps: Option<u64>,
     ) -> Result<Self, TrainError> {
-        let config_path = run_dir.join(files::CONFIG);
+        let config_path = run_folder_config(run_dir)?;
         let mut config = RunConfig::load(&config_path, &[])?;
         if let Some(g) = generations {
             config.run.generations = Some(g);
@@ -632,10 +717,12 @@ impl Experiment {
 
     /// Runs one batch: through the runner, or on the pool.
     fn run_one(&mut self, batch: &EpisodeBatch) -> Result<Vec<EpisodeResult>, TrainError> {
-        match self.runner.as_mut() {
-            Some(r) => r.run(batch),
-            None => Ok(self.run_in_pool(&[batch]).remove(0)),
-        }
+        let results = match self.runner.as_mut() {
+            Some(r) => r.run(batch)?,
+            None => self.run_in_pool(&[batch]).remove(0),
+        };
+        check_finite(batch, &results)?;
+        Ok(results)
     }
 
     /// Runs an evaluation and the next training batch as one.
@@ -644,14 +731,17 @@ impl Experiment {
         eval: &EpisodeBatch,
         train: &EpisodeBatch,
     ) -> Result<(Vec<EpisodeResult>, Vec<EpisodeResult>), TrainError> {
-        match self.runner.as_mut() {
-            Some(r) => r.run_with_eval(eval, train),
+        let (e, t) = match self.runner.as_mut() {
+            Some(r) => r.run_with_eval(eval, train)?,
             None => {
                 let mut both = self.run_in_pool(&[eval, train]);
                 let train = both.pop().expect("two batches");
-                Ok((both.pop().expect("two batches"), train))
+                (both.pop().expect("two batches"), train)
             }
-        }
+        };
+        check_finite(eval, &e)?;
+        check_finite(train, &t)?;
+        Ok((e, t))
     }
 
     /// The jobs of `batches`, in order, as one parallel loop on the pool;
@@ -793,7 +883,16 @@ fn mean(x: &[f64]) -> f64 {
 /// Loads `best.json` of a run folder.
 pub fn load_best(run_dir: &Path) -> Result<BestParams, TrainError> {
     let path = run_dir.join(files::BEST);
-    let bytes = std::fs::read(&path).map_err(|e| run_dir_err(&path, e))?;
+    let bytes = std::fs::read(&path).map_err(|e| {
+        if e.kind() == std::io::ErrorKind::NotFound {
+            run_dir_err(
+                run_dir,
+                "has no best.json yet: the run has not finished a generation",
+            )
+        } else {
+            run_dir_err(&path, e)
+        }
+    })?;
     serde_json::from_slice(&bytes).map_err(|e| run_dir_err(&path, format!("malformed ({e})")))
 }
 
@@ -803,7 +902,7 @@ pub fn eval_run(
     episodes: usize,
     seed: u64,
 ) -> Result<(BestParams, EvalSummary), TrainError> {
-    let config = RunConfig::load(&run_dir.join(files::CONFIG), &[])?;
+    let config = RunConfig::load(&run_folder_config(run_dir)?, &[])?;
     let (proto, policy) = build_parts(&config)?;
     let best = load_best(run_dir)?;
     let refs: Vec<&[f32]> = best.params.iter().map(|p| p.as_slice()).collect();

@@ -54,12 +54,8 @@ pub enum TrajectoryError {
     #[error(transparent)]
     Run(#[from] TrainError),
     /// The trajectory file could not be written.
-    #[error("cannot write trajectory {path}: {source}")]
-    Io {
-        path: String,
-        #[source]
-        source: std::io::Error,
-    },
+    #[error("cannot write trajectory {path}: {cause}")]
+    Io { path: String, cause: std::io::Error },
 }
 
 /// What was written.
@@ -92,7 +88,8 @@ pub fn write_trajectory(
     seed: u64,
     out: &Path,
 ) -> Result<TrajectorySummary, TrajectoryError> {
-    let config = RunConfig::load(&run_dir.join(files::CONFIG), &[]).map_err(TrainError::from)?;
+    let config = RunConfig::load(&crate::train::run_folder_config(run_dir)?, &[])
+        .map_err(TrainError::from)?;
     let (proto, policy) = build_parts(&config).map_err(TrainError::from)?;
     let best = load_best(run_dir)?;
     let params: Vec<&[f32]> = best.params.iter().map(|p| p.as_slice()).collect();
@@ -102,9 +99,9 @@ pub fn write_trajectory(
             path: run_dir.join(files::BEST).display().to_string(),
             message: e.to_string(),
         })?;
-    let io = |source| TrajectoryError::Io {
+    let io = |cause| TrajectoryError::Io {
         path: out.display().to_string(),
-        source,
+        cause,
     };
     if let Some(dir) = out.parent().filter(|d| !d.as_os_str().is_empty()) {
         std::fs::create_dir_all(dir).map_err(io)?;

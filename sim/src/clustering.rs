@@ -372,9 +372,18 @@ impl CommunityGraph {
     pub fn from_json_file(path: impl AsRef<Path>) -> Result<Self, SimError> {
         let path = path.as_ref();
         let shown = path.display().to_string();
-        let text = std::fs::read_to_string(path).map_err(|source| SimError::GraphIo {
-            path: shown.clone(),
-            source,
+        let text = std::fs::read_to_string(path).map_err(|cause| {
+            if cause.kind() == std::io::ErrorKind::NotFound {
+                SimError::Missing {
+                    what: "graph file",
+                    path: shown.clone(),
+                }
+            } else {
+                SimError::GraphIo {
+                    path: shown.clone(),
+                    cause,
+                }
+            }
         })?;
         Self::parse(&text, &shown)
     }
@@ -445,9 +454,9 @@ impl CommunityGraph {
     /// Writes [`Self::to_json`] to `path`.
     pub fn write_json_file(&self, path: impl AsRef<Path>) -> Result<(), SimError> {
         let path = path.as_ref();
-        std::fs::write(path, self.to_json() + "\n").map_err(|source| SimError::GraphIo {
+        std::fs::write(path, self.to_json() + "\n").map_err(|cause| SimError::GraphIo {
             path: path.display().to_string(),
-            source,
+            cause,
         })
     }
 }

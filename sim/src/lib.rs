@@ -149,16 +149,19 @@ pub trait Env: Send {
 /// Errors of environment construction.
 #[derive(Debug, thiserror::Error)]
 pub enum SimError {
-    /// A graph file could not be read.
-    #[error("cannot read graph file {path}: {source}")]
-    GraphIo {
-        path: String,
-        #[source]
-        source: std::io::Error,
-    },
+    /// A model or graph file does not exist (`what` says which kind).
+    #[error("{what} {path} does not exist")]
+    Missing { what: &'static str, path: String },
+    /// A graph file could not be read or written.
+    #[error("cannot access graph file {path}: {cause}")]
+    GraphIo { path: String, cause: std::io::Error },
     /// A graph file is not valid.
     #[error("graph file {path}: {message}")]
     GraphFormat { path: String, message: String },
+    /// A MuJoCo model file is not valid (MuJoCo rejects it, or it does not
+    /// have the modular layout).
+    #[error("MuJoCo model file {path}: {message}")]
+    ModelFormat { path: String, message: String },
     /// A parameter is out of its allowed range.
     #[error("environment parameter `{field}`: {message}")]
     BadParameter { field: String, message: String },

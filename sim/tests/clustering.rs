@@ -635,8 +635,11 @@ fn malformed_json_errors_name_the_problem() {
 #[test]
 fn missing_file_is_an_io_error() {
     match CommunityGraph::from_json_file("/nonexistent/fgrl/graph.json") {
-        Err(SimError::GraphIo { path, .. }) => assert!(path.contains("nonexistent")),
-        other => panic!("expected GraphIo, got {other:?}"),
+        Err(e @ SimError::Missing { .. }) => assert_eq!(
+            e.to_string(),
+            "graph file /nonexistent/fgrl/graph.json does not exist"
+        ),
+        other => panic!("expected Missing, got {other:?}"),
     }
 }
 

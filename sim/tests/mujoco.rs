@@ -321,10 +321,13 @@ fn agent_graph_and_spec_follow_the_body_tree() {
 fn model_file_errors_and_config() {
     let mut config = MujocoConfig::new(Agent::Walker7);
     config.model_file = Some("no/such/walker.xml".into());
-    assert!(matches!(
-        ModularMujocoEnv::new(&config),
-        Err(SimError::GraphIo { .. })
-    ));
+    match ModularMujocoEnv::new(&config) {
+        Err(e @ SimError::Missing { .. }) => assert_eq!(
+            e.to_string(),
+            "MuJoCo model file no/such/walker.xml does not exist"
+        ),
+        other => panic!("expected Missing, got {:?}", other.err()),
+    }
 
     let dir = std::env::temp_dir().join(format!("fgrl-mujoco-test-{}", std::process::id()));
     std::fs::create_dir_all(&dir).unwrap();
@@ -333,7 +336,7 @@ fn model_file_errors_and_config() {
     config.model_file = Some(bad.clone());
     assert!(matches!(
         ModularMujocoEnv::new(&config),
-        Err(SimError::GraphFormat { .. })
+        Err(SimError::ModelFormat { .. })
     ));
     // Loadable, but not SMP's layout (no root joints).
     std::fs::write(
@@ -343,7 +346,7 @@ fn model_file_errors_and_config() {
     .unwrap();
     assert!(matches!(
         ModularMujocoEnv::new(&config),
-        Err(SimError::GraphFormat { .. })
+        Err(SimError::ModelFormat { .. })
     ));
     std::fs::remove_dir_all(&dir).unwrap();
 

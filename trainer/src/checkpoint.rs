@@ -19,12 +19,8 @@ pub const CHECKPOINT_FORMAT: u32 = 1;
 #[derive(Debug, thiserror::Error)]
 pub enum CheckpointError {
     /// Reading or writing failed.
-    #[error("checkpoint {path}: {source}")]
-    Io {
-        path: String,
-        #[source]
-        source: std::io::Error,
-    },
+    #[error("checkpoint {path}: {cause}")]
+    Io { path: String, cause: std::io::Error },
     /// The file is not a checkpoint this version understands.
     #[error("checkpoint {path}: {message}")]
     Format { path: String, message: String },
@@ -105,10 +101,10 @@ impl Checkpointer for FileCheckpointer {
         let bytes = match std::fs::read(&self.path) {
             Ok(b) => b,
             Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(None),
-            Err(source) => {
+            Err(cause) => {
                 return Err(CheckpointError::Io {
                     path: self.path.display().to_string(),
-                    source,
+                    cause,
                 })
             }
         };
@@ -133,9 +129,9 @@ impl Checkpointer for FileCheckpointer {
 /// Writes `bytes` to `path` atomically: a temporary file beside it, fsync,
 /// rename over the target, fsync of the folder.
 pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<(), CheckpointError> {
-    let io = |source| CheckpointError::Io {
+    let io = |cause| CheckpointError::Io {
         path: path.display().to_string(),
-        source,
+        cause,
     };
     let dir = path
         .parent()

@@ -96,12 +96,8 @@ impl Default for OptimizerConfig {
 #[derive(Debug, thiserror::Error)]
 pub enum TrainerError {
     /// An optimiser failed.
-    #[error("CMA-ES of level {level}: {source}")]
-    Cma {
-        level: usize,
-        #[source]
-        source: CmaError,
-    },
+    #[error("CMA-ES of level {level}: {cause}")]
+    Cma { level: usize, cause: CmaError },
     /// Returns do not fit the generation.
     #[error("returns: {0}")]
     Returns(String),
@@ -173,7 +169,7 @@ impl PopulationTrainer {
                 seed: s,
             };
             optimizers.push(
-                CmaEs::new(cfg, mean0).map_err(|source| TrainerError::Cma { level: l, source })?,
+                CmaEs::new(cfg, mean0).map_err(|cause| TrainerError::Cma { level: l, cause })?,
             );
         }
         Ok(PopulationTrainer {
@@ -197,7 +193,7 @@ impl PopulationTrainer {
             .into_iter()
             .enumerate()
             .map(|(l, s)| {
-                CmaEs::from_state(s).map_err(|source| TrainerError::Cma { level: l, source })
+                CmaEs::from_state(s).map_err(|cause| TrainerError::Cma { level: l, cause })
             })
             .collect::<Result<Vec<_>, _>>()?;
         Ok(PopulationTrainer {
@@ -298,7 +294,7 @@ impl PopulationTrainer {
                         .collect();
                     let neg: Vec<f64> = fit.iter().map(|f| -f).collect();
                     opt.tell(&neg)
-                        .map_err(|source| TrainerError::Cma { level: l, source })?;
+                        .map_err(|cause| TrainerError::Cma { level: l, cause })?;
                     all.push(fit);
                 }
             }
@@ -312,7 +308,7 @@ impl PopulationTrainer {
                 let neg: Vec<f64> = fit.iter().map(|f| -f).collect();
                 self.optimizers[0]
                     .tell(&neg)
-                    .map_err(|source| TrainerError::Cma { level: 0, source })?;
+                    .map_err(|cause| TrainerError::Cma { level: 0, cause })?;
                 all.push(fit);
             }
         }

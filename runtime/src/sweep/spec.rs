@@ -38,6 +38,12 @@ use crate::config::RunConfig;
 /// Errors of a sweep file.
 #[derive(Debug, thiserror::Error)]
 pub enum SpecError {
+    /// The file does not exist.
+    #[error("sweep file {path} does not exist")]
+    Missing {
+        /// The file.
+        path: String,
+    },
     /// The file could not be read.
     #[error("cannot read sweep file {path}: {cause}")]
     Io {
@@ -249,9 +255,13 @@ fn sanitize(s: &str) -> String {
 impl SweepSpec {
     /// Reads and checks a sweep file.
     pub fn load(path: &Path) -> Result<Self, SpecError> {
-        let text = std::fs::read_to_string(path).map_err(|cause| SpecError::Io {
-            path: path.display().to_string(),
-            cause,
+        let text = std::fs::read_to_string(path).map_err(|cause| {
+            let path = path.display().to_string();
+            if cause.kind() == std::io::ErrorKind::NotFound {
+                SpecError::Missing { path }
+            } else {
+                SpecError::Io { path, cause }
+            }
         })?;
         Self::from_toml_str(&text, path)
     }

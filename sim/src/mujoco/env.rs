@@ -76,7 +76,7 @@ pub struct ModularMujocoEnv {
 }
 
 fn format_err(path: &Path, message: impl Into<String>) -> SimError {
-    SimError::GraphFormat {
+    SimError::ModelFormat {
         path: path.display().to_string(),
         message: message.into(),
     }
@@ -108,8 +108,8 @@ impl ModularMujocoEnv {
     /// Loads the model file of `config` and builds the environment.
     ///
     /// # Errors
-    /// [`SimError::GraphIo`] when the model file is missing,
-    /// [`SimError::GraphFormat`] when MuJoCo rejects it or it does not have
+    /// [`SimError::Missing`] when the model file is missing,
+    /// [`SimError::ModelFormat`] when MuJoCo rejects it or it does not have
     /// SMP's layout (one tree under the world, root joints x-slide, z-slide,
     /// y-hinge on the torso, exactly one limited hinge per other body, at most
     /// one joint actuator per body), [`SimError::BadParameter`] for a zero
@@ -117,17 +117,18 @@ impl ModularMujocoEnv {
     pub fn new(config: &MujocoConfig) -> Result<Self, SimError> {
         let path = config
             .resolve_model_file()
-            .ok_or_else(|| SimError::GraphIo {
-                path: format!("{}/{}.xml", super::MORPHOLOGY_DIR, config.agent.name()),
-                source: std::io::Error::new(
-                    std::io::ErrorKind::NotFound,
-                    "model file not found in the current directory, its ancestors or the workspace",
+            .ok_or_else(|| SimError::Missing {
+                what: "MuJoCo model file",
+                path: format!(
+                    "{}/{}.xml (looked for in the current folder, its ancestors and the workspace)",
+                    super::MORPHOLOGY_DIR,
+                    config.agent.name()
                 ),
             })?;
         if !path.is_file() {
-            return Err(SimError::GraphIo {
+            return Err(SimError::Missing {
+                what: "MuJoCo model file",
                 path: path.display().to_string(),
-                source: std::io::Error::new(std::io::ErrorKind::NotFound, "no such file"),
             });
         }
         let model = MjModel::from_xml(&path).map_err(|e| format_err(&path, e.to_string()))?;

@@ -105,16 +105,16 @@ impl Kinematics {
     /// Loads a model file.
     ///
     /// # Errors
-    /// [`SimError::GraphIo`] when the file is missing, [`SimError::GraphFormat`]
+    /// [`SimError::Missing`] when the file is missing, [`SimError::ModelFormat`]
     /// when MuJoCo rejects it.
     pub fn from_file(path: &Path) -> Result<Self, SimError> {
         if !path.is_file() {
-            return Err(SimError::GraphIo {
+            return Err(SimError::Missing {
+                what: "MuJoCo model file",
                 path: path.display().to_string(),
-                source: std::io::Error::new(std::io::ErrorKind::NotFound, "no such model file"),
             });
         }
-        let model = MjModel::from_xml(path).map_err(|e| SimError::GraphFormat {
+        let model = MjModel::from_xml(path).map_err(|e| SimError::ModelFormat {
             path: path.display().to_string(),
             message: e.to_string(),
         })?;
