@@ -37,19 +37,30 @@ pub enum LaunchError {
     #[error(transparent)]
     Ipc(#[from] IpcError),
     /// A child could not be started.
-    #[error("starting {role}: {source}")]
+    #[error("starting {role}: {cause}")]
     Spawn {
         /// The child's role.
         role: String,
         /// Why.
-        #[source]
-        source: std::io::Error,
+        cause: std::io::Error,
     },
     /// A child failed for a reason a restart does not fix.
     #[error("{role} failed (its error is above); the run was stopped with its checkpoint; fix the cause, then continue with `fgrl launch --resume {}`", run_dir.display())]
     Fatal {
         /// The child's role.
         role: String,
+        /// Run folder.
+        run_dir: PathBuf,
+    },
+    /// A child died at every start, however slowly.
+    #[error("{role} died {deaths} times in a row without the run completing a generation (last: {last}); the run was stopped with its checkpoint; fix the cause, then continue with `fgrl launch --resume {}`", run_dir.display())]
+    FailedStarts {
+        /// The child's role.
+        role: String,
+        /// Deaths in a row.
+        deaths: usize,
+        /// How it died the last time.
+        last: String,
         /// Run folder.
         run_dir: PathBuf,
     },
@@ -212,6 +223,24 @@ struct Running {
     restart_at: Option<Instant>,
     /// When it was last started.
     started: Instant,
+    /// The run's progress mark ([`progress_mark`]) when it was last started.
+    mark_at_start: u64,
+    /// Deaths in a row with no progress of the run since the start before.
+    failed_starts: usize,
+}
+
+/// A mark that changes whenever the run completes a generation: the length
+/// of its `metrics.csv` (0 before the first).
+fn progress_mark(run_dir: &Path) -> u64 {
+    std::fs::metadata(run_dir.join(crate::train::files::METRICS)).map_or(0, |m| m.len())
+}
+
+/// Counts a death: `progressed` when the run completed a generation since
+/// the process was last started. Returns the deaths in a row without progress
+/// (a "failed start"), whatever their spacing in time.
+pub fn count_failed_start(failed_starts: &mut usize, progressed: bool) -> usize {
+    *failed_starts = if progressed { 0 } else { *failed_starts + 1 };
+    *failed_starts
 }
 
 /// A process that lived at least this long before it died is started again
@@ -343,9 +372,9 @@ fn absolute(p: &Path) -> PathBuf {
 fn spawn(plan: &LaunchPlan, exe: &Path, role: Role, restart: bool) -> Result<Child, LaunchError> {
     plan.command(exe, role, restart)
         .spawn()
-        .map_err(|source| LaunchError::Spawn {
+        .map_err(|cause| LaunchError::Spawn {
             role: role.to_string(),
-            source,
+            cause,
         })
 }
 
@@ -377,9 +406,9 @@ pub fn launch(plan: &LaunchPlan, stop: Arc<AtomicBool>) -> Result<bool, LaunchEr
 }
 
 fn supervise(plan: &LaunchPlan, stop: Arc<AtomicBool>) -> Result<bool, LaunchError> {
-    let exe = std::env::current_exe().map_err(|source| LaunchError::Spawn {
+    let exe = std::env::current_exe().map_err(|cause| LaunchError::Spawn {
         role: "fgrl".into(),
-        source,
+        cause,
     })?;
     let mut roles = vec![Role::Trainer, Role::Policy];
     roles.extend((0..plan.graph.simulators).map(Role::Sim));
@@ -397,6 +426,8 @@ fn supervise(plan: &LaunchPlan, stop: Arc<AtomicBool>) -> Result<bool, LaunchErr
                 restarts: VecDeque::new(),
                 restart_at: None,
                 started: Instant::now(),
+                mark_at_start: progress_mark(&plan.run_dir),
+                failed_starts: 0,
             }),
             Err(e) => {
                 terminate(&mut children);
@@ -448,6 +479,7 @@ fn supervise(plan: &LaunchPlan, stop: Arc<AtomicBool>) -> Result<bool, LaunchErr
                             children[k].status = None;
                             children[k].restart_at = None;
                             children[k].started = Instant::now();
+                            children[k].mark_at_start = progress_mark(&plan.run_dir);
                         }
                         Err(e) => {
                             terminate(&mut children);
@@ -469,6 +501,22 @@ fn supervise(plan: &LaunchPlan, stop: Arc<AtomicBool>) -> Result<bool, LaunchErr
                 terminate(&mut children);
                 return Err(LaunchError::Fatal {
                     role: role.to_string(),
+                    run_dir: plan.run_dir.clone(),
+                });
+            }
+            let progressed = progress_mark(&plan.run_dir) != children[k].mark_at_start;
+            let in_a_row = count_failed_start(&mut children[k].failed_starts, progressed);
+            if in_a_row > plan.graph.max_restarts {
+                log.note(&format!(
+                    "{role} died ({}), {in_a_row} time(s) in a row without the run completing a generation; giving up (processes.max_restarts = {})",
+                    describe(&status),
+                    plan.graph.max_restarts
+                ));
+                terminate(&mut children);
+                return Err(LaunchError::FailedStarts {
+                    role: role.to_string(),
+                    deaths: in_a_row,
+                    last: describe(&status),
                     run_dir: plan.run_dir.clone(),
                 });
             }

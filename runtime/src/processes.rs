@@ -12,10 +12,12 @@
 //! count = 1      # seats for simulators started by hand (`--run-id`)
 //! wait = 300     # seconds the run waits while no simulator is connected (0: forever)
 //! command = ["python3", "my_sim.py"]   # optional: `fgrl launch` starts and supervises it
+//!                                      # ("none": as if absent, e.g. `--set processes.external.command=none`)
 //! [processes.policy]
 //! threads = 1    # lanes of the policy process: lane k serves seats k, k + threads, ...
 //! pin = true     # with a lane per core: lane k and its simulators on CPU k
 //! [processes.trainer]
+//! policy_wait = 120   # seconds the trainer waits for a policy process
 //! ```
 //!
 //! Validated before anything starts; every error names the field.
@@ -59,6 +61,9 @@ pub struct ProcessGraph {
     pub max_restarts: usize,
     /// The window of `max_restarts`.
     pub restart_window: Duration,
+    /// How long the trainer waits for a policy process, at start and
+    /// whenever it went away (`processes.trainer.policy_wait`, default 120 s).
+    pub policy_wait: Duration,
 }
 
 impl ProcessGraph {
@@ -222,7 +227,11 @@ impl ProcessGraph {
         let wait = seconds(external, "external", "wait", 300.0, 0.0)?;
         let sim_wait = (wait > 0.0).then(|| Duration::from_secs_f64(wait));
         let external_command = match external.get("command") {
+            // `--set processes.external.command=none`: the seats stay, for
+            // simulators started by hand (a config's command taken off
+            // without editing the file).
             None => None,
+            Some(toml::Value::String(s)) if s == "none" => None,
             Some(toml::Value::Array(a)) => {
                 let words = a
                     .iter()
@@ -244,8 +253,11 @@ impl ProcessGraph {
             }
             Some(other) => {
                 return Err(GraphError(format!(
-                    "processes.external.command must be an array of strings, not {}",
-                    other.type_str()
+                    "processes.external.command must be an array of strings, or \"none\" for simulators started by hand, not {}",
+                    match other {
+                        toml::Value::String(s) => format!("the string {s:?}"),
+                        o => o.type_str().to_string(),
+                    }
                 )))
             }
         };
@@ -271,11 +283,10 @@ impl ProcessGraph {
                 )))
             }
         };
-        known_keys(
-            roles.get("trainer").copied().unwrap_or(&empty),
-            "trainer",
-            &[],
-        )?;
+        let trainer = roles.get("trainer").copied().unwrap_or(&empty);
+        known_keys(trainer, "trainer", &["policy_wait"])?;
+        let policy_wait =
+            Duration::from_secs_f64(seconds(trainer, "trainer", "policy_wait", 120.0, 1.0)?);
         Ok(ProcessGraph {
             simulators,
             slots,
@@ -287,6 +298,7 @@ impl ProcessGraph {
             external_command,
             max_restarts,
             restart_window,
+            policy_wait,
         })
     }
 }
@@ -298,6 +310,35 @@ mod tests {
     fn parse(text: &str) -> Result<ProcessGraph, GraphError> {
         let t: toml::Table = text.parse().unwrap();
         ProcessGraph::from_table(t.get("processes").unwrap().as_table().unwrap())
+    }
+
+    #[test]
+    fn an_external_command_of_none_leaves_the_seats_to_simulators_started_by_hand() {
+        let base = "[processes.sim]\ncount = 0\n[processes.external]\ncount = 2\n";
+        let launched = parse(&format!("{base}command = [\"sim\"]\n")).unwrap();
+        assert_eq!(launched.external_command, Some(vec!["sim".to_string()]));
+        let by_hand = parse(&format!("{base}command = \"none\"\n")).unwrap();
+        assert_eq!(
+            (by_hand.external_command, by_hand.external_seats),
+            (None, 2)
+        );
+        let e = parse(&format!("{base}command = \"sim.py\"\n")).unwrap_err();
+        assert!(
+            e.to_string()
+                .contains("or \"none\" for simulators started by hand, not the string \"sim.py\""),
+            "{e}"
+        );
+        let e = parse(&format!("{base}command = []\n")).unwrap_err();
+        assert!(e.to_string().contains("non-empty array"), "{e}");
+        let t =
+            parse("[processes.sim]\ncount = 1\nslots = 1\n[processes.trainer]\npolicy_wait = 5\n");
+        assert_eq!(t.unwrap().policy_wait, Duration::from_secs(5));
+        let e =
+            parse("[processes.sim]\ncount = 1\nslots = 1\n[processes.trainer]\npolicy_wait = 0\n");
+        assert!(e
+            .unwrap_err()
+            .to_string()
+            .contains("processes.trainer.policy_wait must be at least 1 s"));
     }
 
     #[test]

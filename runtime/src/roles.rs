@@ -35,10 +35,10 @@ use fgrl_ipc::channels::{self, JOIN_CHANNEL_PORTS, REPLY_CHANNEL_PORTS};
 use fgrl_ipc::client::{self as sim_client, stats_from_wire, ClientError, ClientOptions};
 use fgrl_ipc::profiler::{Hop, Profiler};
 use fgrl_ipc::protocol::{
-    check_peer, control, flags, get_name, join_flags, join_status, now_ns, random_id, returns_kind,
-    slot_kind, ActHeader, EpisodeReturn, EpisodeTag, JoinReply, JoinRequest, ObsHeader,
-    ParamsHeader, Phase, ReturnsHeader, SlotCommand, SlotReport, ANY_SEAT, LAYOUT_FINGERPRINT,
-    MAX_LEVELS, PROTOCOL_VERSION,
+    check_peer, control, first_non_finite, flags, get_name, join_flags, join_status, now_ns,
+    random_id, returns_kind, slot_kind, version_refusal, ActHeader, EpisodeReturn, EpisodeTag,
+    JoinReply, JoinRequest, ObsHeader, ParamsHeader, Phase, ReturnsHeader, SlotCommand, SlotReport,
+    ANY_SEAT, MAX_LEVELS,
 };
 use fgrl_ipc::{
     self as ipc, IpcError, Ports, Receiver, RunNode, Sender, Waiter, Wake, LIVENESS_TICK,
@@ -75,6 +75,9 @@ pub enum RoleError {
     /// The run waited for simulators in vain.
     #[error("{0}")]
     NoSimulator(String),
+    /// An episode sent non-finite values wherever it ran.
+    #[error("{0}")]
+    NonFinite(String),
 }
 
 impl RoleError {
@@ -83,6 +86,9 @@ impl RoleError {
     /// simulators in vain (`fgrl launch` then stops the run instead of
     /// restarting the process).
     pub fn is_fatal(&self) -> bool {
+        if let RoleError::Train(e) = self {
+            return e.is_fatal();
+        }
         matches!(
             self,
             RoleError::Config(_)
@@ -90,7 +96,7 @@ impl RoleError {
                 | RoleError::Setup(_)
                 | RoleError::Invalid(_)
                 | RoleError::NoSimulator(_)
-                | RoleError::Train(TrainError::Setup(_))
+                | RoleError::NonFinite(_)
                 | RoleError::Client(ClientError::Refused { .. })
                 | RoleError::Client(ClientError::Invalid(_))
         )
@@ -242,7 +248,13 @@ struct Work {
     requeued: Vec<usize>,
     results: Vec<Option<EpisodeReturn>>,
     done: usize,
+    /// Per job: sessions dropped in a row for a non-finite value in it.
+    non_finite: Vec<u8>,
 }
+
+/// Sessions an episode job may lose to non-finite values before the policy
+/// stops the run: on that many simulators the task itself produced them.
+pub const NON_FINITE_STRIKES: u8 = 3;
 
 /// The parameter vectors (one per level) of `job` in a batch's payload.
 fn params_in<'a>(header: &ParamsHeader, params: &'a [f32], job: usize) -> [&'a [f32]; MAX_LEVELS] {
@@ -326,6 +338,8 @@ struct LinkMeta {
     opened: bool,
     /// Set by the lane when it finds the link broken; the control thread drops it.
     lost: Option<String>,
+    /// With `lost`: the job whose episode sent a non-finite value.
+    non_finite_job: Option<usize>,
 }
 
 /// What the control thread and the lanes share.
@@ -441,11 +455,8 @@ impl Admission<'_> {
         links: &[LinkMeta],
     ) -> Result<(u32, Option<usize>), String> {
         let name = get_name(&req.name);
-        if req.version != PROTOCOL_VERSION || req.fingerprint != LAYOUT_FINGERPRINT {
-            return Err(format!(
-                "simulator {name:?} speaks fgrl protocol version {} (layout {:#018x}); run {} speaks version {PROTOCOL_VERSION} (layout {LAYOUT_FINGERPRINT:#018x}): use a client of protocol version {PROTOCOL_VERSION}",
-                req.version, req.fingerprint, self.run_id
-            ));
+        if let Some(why) = version_refusal(&name, self.run_id, req.version, req.fingerprint) {
+            return Err(why);
         }
         let decl = AgentDecl::read(req, edges)?;
         decl.check(req.num_slots as usize, self.spec, self.morphology)?;
@@ -530,6 +541,9 @@ struct PolicyCtx<'a> {
     graph: &'a ProcessGraph,
     policy: &'a Policy,
     obs_len: usize,
+    obs_dim: usize,
+    /// Continuous actions (in [-1, 1]), else discrete choices.
+    continuous: bool,
     act_len: usize,
     levels: usize,
     lanes: usize,
@@ -623,6 +637,8 @@ fn policy_process(
         graph: &graph,
         policy: &policy,
         obs_len: spec.obs_len(),
+        obs_dim: spec.obs_dim,
+        continuous: matches!(spec.action_space, fgrl_sim::ActionSpace::Continuous { .. }),
         act_len: spec.action_len(),
         levels,
         lanes: graph.policy_threads.max(1),
@@ -812,6 +828,7 @@ fn control_loop(
                         sent_at: Instant::now(),
                         opened: false,
                         lost: None,
+                        non_finite_job: None,
                     });
                     drop(sh);
                     woke.push(lane);
@@ -906,6 +923,7 @@ fn control_loop(
                 params: Arc::new(sample.payload().to_vec()),
                 next_job: 0,
                 requeued: Vec::new(),
+                non_finite: vec![0; h.num_jobs()],
                 results: vec![None; h.num_jobs()],
                 done: 0,
             });
@@ -935,7 +953,9 @@ fn control_loop(
             for (li, link) in sh.links.iter().enumerate() {
                 let id = format!("{:016x}", link.nonce);
                 if let Some(e) = &link.lost {
-                    lost.push((li, e.clone(), false));
+                    // A managed simulator that sent a non-finite value is
+                    // killed and replaced, like a hung one.
+                    lost.push((li, e.clone(), link.non_finite_job.is_some()));
                 } else if dead.iter().any(|d| d.ends_with(&id)) {
                     lost.push((li, "its process died".into(), false));
                 } else if link.busy && link.sent_at.elapsed() > graph.sim_timeout {
@@ -948,7 +968,19 @@ fn control_loop(
             }
             let requeued = !lost.is_empty();
             for (li, reason, kill) in lost.into_iter().rev() {
-                drop_link(&mut sh, li, &reason, kill);
+                let gone = drop_link(&mut sh, li, &reason, kill);
+                if let (Some(j), Some(w)) = (gone.non_finite_job, sh.work.as_mut()) {
+                    if let Some(n) = w.non_finite.get_mut(j) {
+                        *n += 1;
+                        if *n >= NON_FINITE_STRIKES {
+                            let tag = w.header.job(j).tag;
+                            return Err(RoleError::NonFinite(format!(
+                                "episode {} of parameter set {} (generation {}, phase {}) sent non-finite values on {n} simulators in a row (last: seat {}: {reason}): the task itself produces them at this episode's seed; the run was stopped",
+                                tag.episode, tag.set, tag.generation, tag.phase, gone.seat
+                            )));
+                        }
+                    }
+                }
             }
             if sh.links.iter().any(|l| l.ready) || sh.work.is_none() {
                 last_served = Instant::now();
@@ -1166,6 +1198,16 @@ fn lane_loop(ctx: &PolicyCtx<'_>, lane: usize, stop: &AtomicBool) -> Result<(), 
                         continue 'links;
                     }
                 }
+                // Non-finite values are a protocol error of this simulator,
+                // never data: the session is dropped, its episodes run again.
+                if let Some(bad) =
+                    first_non_finite(&reports[..n], sample.payload(), obs_len, ctx.obs_dim)
+                {
+                    let job = link.slots[bad.slot].job;
+                    flag_non_finite(ctx, link.nonce, bad.to_string(), job);
+                    finished_batch = true;
+                    continue 'links;
+                }
                 let mut cmds = ActHeader {
                     obs_sent_ns: h.sim_sent_ns,
                     policy_recv_ns: recv_ns,
@@ -1248,6 +1290,9 @@ fn lane_loop(ctx: &PolicyCtx<'_>, lane: usize, stop: &AtomicBool) -> Result<(), 
                 if continuing {
                     link.step += 1;
                     cmds.policy_done_ns = done_ns;
+                    if ctx.continuous {
+                        bound_actions(&mut scratch);
+                    }
                     link.act_tx.send(n * act_len, |acts| {
                         acts.copy_from_slice(&scratch);
                         cmds
@@ -1271,6 +1316,15 @@ fn lane_loop(ctx: &PolicyCtx<'_>, lane: usize, stop: &AtomicBool) -> Result<(), 
     }
 }
 
+/// Continuous actions as the protocol promises them: finite and in
+/// [-1, 1]. They come from a tanh, so this changes nothing unless a value
+/// went wrong; a NaN becomes 0.
+pub fn bound_actions(actions: &mut [f32]) {
+    for a in actions {
+        *a = if a.is_nan() { 0.0 } else { a.clamp(-1.0, 1.0) };
+    }
+}
+
 /// Row `k` of an observation batch.
 fn obs_of(obs: &[f32], k: usize, obs_len: usize) -> &[f32] {
     &obs[k * obs_len..(k + 1) * obs_len]
@@ -1280,6 +1334,16 @@ fn obs_of(obs: &[f32], k: usize, obs_len: usize) -> &[f32] {
 fn flag_lost(ctx: &PolicyCtx<'_>, nonce: u64, reason: String) {
     if let Some(m) = ctx.lock().links.iter_mut().find(|m| m.nonce == nonce) {
         m.lost.get_or_insert(reason);
+    }
+}
+
+/// [`flag_lost`] for a non-finite value in the episode of `job`.
+fn flag_non_finite(ctx: &PolicyCtx<'_>, nonce: u64, reason: String, job: Option<usize>) {
+    if let Some(m) = ctx.lock().links.iter_mut().find(|m| m.nonce == nonce) {
+        if m.lost.is_none() {
+            m.lost = Some(reason);
+            m.non_finite_job = job;
+        }
     }
 }
 
@@ -1309,19 +1373,22 @@ pub struct IpcRunner {
     prof: Profiler,
     checkpoint_every: u64,
     session: u64,
+    policy_wait: Duration,
 }
 
 /// How long the trainer waits for the policy to acknowledge a batch before it sends it again.
 pub const ACK_TIMEOUT: Duration = Duration::from_secs(1);
 
 impl IpcRunner {
-    /// Joins the run and waits for the policy process to appear; the latency
+    /// Joins the run and waits up to `policy_wait` for the policy process to
+    /// appear (and, later, for it to come back when it went away); the latency
     /// counters go to `profile_dir` every `checkpoint_every` generations and at the end.
     pub fn connect(
         node: RunNode,
         sizes: Vec<usize>,
         profile_dir: Option<PathBuf>,
         checkpoint_every: u64,
+        policy_wait: Duration,
     ) -> Result<Self, IpcError> {
         if sizes.len() > MAX_LEVELS {
             return Err(IpcError::Protocol(format!(
@@ -1332,7 +1399,7 @@ impl IpcRunner {
         let returns_rx = node.receiver::<EpisodeReturn, ReturnsHeader>(channels::RETURNS)?;
         let total: usize = sizes.iter().sum();
         let params_tx = node.sender::<f32, ParamsHeader>(channels::PARAMS, total * 8)?;
-        params_tx.wait_connected(&node, STARTUP_TIMEOUT)?;
+        params_tx.wait_connected(&node, policy_wait)?;
         Ok(IpcRunner {
             node,
             params_tx,
@@ -1342,6 +1409,7 @@ impl IpcRunner {
             prof: Profiler::new("trainer", 0, profile_dir),
             checkpoint_every: checkpoint_every.max(1),
             session: random_id(),
+            policy_wait,
         })
     }
 
@@ -1518,10 +1586,10 @@ impl IpcRunner {
                     acked_by = None;
                     policy_lost = true;
                     let t = *policy_missing.get_or_insert_with(Instant::now);
-                    if t.elapsed() > STARTUP_TIMEOUT {
+                    if t.elapsed() > self.policy_wait {
                         return Err(IpcError::PeerGone(format!(
-                            "no policy process for {:.0} s",
-                            STARTUP_TIMEOUT.as_secs_f64()
+                            "no policy process for {:.0} s (processes.trainer.policy_wait)",
+                            self.policy_wait.as_secs_f64()
                         )));
                     }
                 }
@@ -1594,15 +1662,15 @@ pub fn run_trainer(
     start: TrainerStart,
     mut observe: impl FnMut(&GenerationRecord, u64),
 ) -> Result<bool, RoleError> {
-    let mut exp = match start {
+    let (mut exp, graph) = match start {
         TrainerStart::New { config, dir } => {
-            ProcessGraph::from_config(&config)?;
-            Experiment::create(*config, &dir)?
+            let graph = ProcessGraph::from_config(&config)?;
+            (Experiment::create(*config, &dir)?, graph)
         }
         TrainerStart::Resume { dir, generations } => {
             let exp = Experiment::resume(&dir, generations)?;
-            ProcessGraph::from_config(exp.config())?;
-            exp
+            let graph = ProcessGraph::from_config(exp.config())?;
+            (exp, graph)
         }
     };
     let node = RunNode::open(run_id, "trainer")?;
@@ -1611,6 +1679,7 @@ pub fn run_trainer(
         exp.policy().param_counts(),
         Some(exp.run_dir().join(fgrl_ipc::profiler::DIR)),
         exp.config().run.checkpoint_every,
+        graph.policy_wait,
     ) {
         Ok(r) => r,
         Err(IpcError::Stopped) => {
@@ -1626,8 +1695,17 @@ pub fn run_trainer(
     let target = exp.config().run.generation_limit();
     let never = AtomicBool::new(false);
     let result = exp.run(&never, |r| observe(r, target));
+    // The others stop with the run: when it is over, or stopped for a reason
+    // a restart cannot fix. A trainer that fails otherwise is restarted by
+    // `fgrl launch` and needs the policy and the simulators as they are.
+    let ends_run = match &result {
+        Ok(_) | Err(TrainError::Interrupted) => true,
+        Err(e) => e.is_fatal(),
+    };
     if let Some(mut r) = exp.take_runner() {
-        r.finish();
+        if ends_run {
+            r.finish();
+        }
     }
     match result {
         Ok(done) => Ok(done),

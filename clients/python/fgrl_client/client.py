@@ -194,9 +194,10 @@ class _Channel:
                 .user_header(header)
                 .max_publishers(senders)
                 .max_subscribers(receivers)
-                .history_size(0)
-                .subscriber_max_buffer_size(4)
-                .subscriber_max_borrowed_samples(2)
+                .max_nodes(p.max_nodes(senders, receivers))
+                .history_size(p.HISTORY_SIZE)
+                .subscriber_max_buffer_size(p.SUBSCRIBER_MAX_BUFFER_SIZE)
+                .subscriber_max_borrowed_samples(p.SUBSCRIBER_MAX_BORROWED_SAMPLES)
                 .open_or_create()
             )
         except Exception as e:  # noqa: BLE001
@@ -207,6 +208,7 @@ class _Channel:
                 .event()
                 .max_notifiers(senders)
                 .max_listeners(receivers)
+                .max_nodes(p.max_nodes(senders, receivers))
                 .open_or_create()
             )
         except Exception as e:  # noqa: BLE001

@@ -32,6 +32,18 @@ ANY_SEAT = 0xFFFF_FFFF
 JOIN_PORTS = 80
 #: Longest simulator name and morphology name in a JoinRequest, bytes.
 NAME_LEN = 64
+# Service settings, as runtime/src/ipc/protocol.rs `mod service` (docs/protocol.md,
+# "Service settings"): whoever opens a service first creates it with these.
+HISTORY_SIZE = 0
+SUBSCRIBER_MAX_BUFFER_SIZE = 4
+SUBSCRIBER_MAX_BORROWED_SAMPLES = 2
+MIN_NODES = 20
+
+
+def max_nodes(publishers: int, subscribers: int) -> int:
+    """Nodes a service has room for: every port's and as many for dead ones, at least 20."""
+    return max(2 * (publishers + subscribers), MIN_NODES)
+
 
 #: Channel a simulator asks to join on (80 senders, 1 receiver).
 JOIN_CHANNEL = "join"

@@ -221,7 +221,7 @@ impl Ports {
     /// Nodes that may open the service: every port's, plus room for nodes
     /// that died and are not removed yet (at least iceoryx2's default 20).
     pub fn nodes(&self) -> usize {
-        (2 * (self.senders + self.receivers)).max(20)
+        crate::protocol::service::max_nodes(self.senders, self.receivers)
     }
 
     /// One sender, one receiver: every data channel.
@@ -291,9 +291,11 @@ impl RunNode {
             .max_publishers(ports.senders)
             .max_subscribers(ports.receivers)
             .max_nodes(ports.nodes())
-            .history_size(0)
-            .subscriber_max_buffer_size(4)
-            .subscriber_max_borrowed_samples(2)
+            .history_size(crate::protocol::service::HISTORY_SIZE)
+            .subscriber_max_buffer_size(crate::protocol::service::SUBSCRIBER_MAX_BUFFER_SIZE)
+            .subscriber_max_borrowed_samples(
+                crate::protocol::service::SUBSCRIBER_MAX_BORROWED_SAMPLES,
+            )
             .open_or_create()
             .map_err(|e| ice(&format!("service {channel}"), e))?;
         let event = self

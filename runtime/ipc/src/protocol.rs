@@ -298,6 +298,80 @@ pub struct SlotReport {
     pub tag: EpisodeTag,
 }
 
+/// The first non-finite value of an observation batch ([`first_non_finite`]).
+#[derive(Clone, Debug, PartialEq)]
+pub struct NonFinite {
+    /// The slot.
+    pub slot: usize,
+    /// The field: `reward`, `success`, `nmi`, or `observation[node n][i]`.
+    pub field: String,
+    /// The value (NaN or ±inf).
+    pub value: f32,
+}
+
+impl std::fmt::Display for NonFinite {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(
+            f,
+            "slot {} sent {} = {} (every value must be finite)",
+            self.slot, self.field, self.value
+        )
+    }
+}
+
+/// True for NaN and ±inf: the exponent bits all set. On the bits, so that
+/// the loop over a row is integer work the compiler vectorises.
+#[inline]
+fn non_finite_bits(v: f32) -> bool {
+    v.to_bits() & 0x7f80_0000 == 0x7f80_0000
+}
+
+/// Checks one observation batch in one pass: the reward of every `STEP`
+/// report, `success` and `nmi` where their flags say they are set, and the
+/// observation row (`obs_len` values, `obs_dim` per node) of every slot
+/// reporting `RESET` or `STEP`. Idle slots and slots from `reports.len()`
+/// on are not read. Returns the first non-finite value, located.
+pub fn first_non_finite(
+    reports: &[SlotReport],
+    payload: &[f32],
+    obs_len: usize,
+    obs_dim: usize,
+) -> Option<NonFinite> {
+    for (k, r) in reports.iter().enumerate() {
+        if r.kind != slot_kind::RESET && r.kind != slot_kind::STEP {
+            continue;
+        }
+        let bad = |field: &str, value: f32| NonFinite {
+            slot: k,
+            field: field.to_string(),
+            value,
+        };
+        if r.kind == slot_kind::STEP && !r.reward.is_finite() {
+            return Some(bad("reward", r.reward));
+        }
+        if r.flags & flags::HAS_SUCCESS != 0 && !r.success.is_finite() {
+            return Some(bad("success", r.success));
+        }
+        if r.flags & flags::HAS_NMI != 0 && !r.nmi.is_finite() {
+            return Some(bad("nmi", r.nmi));
+        }
+        let Some(row) = payload.get(k * obs_len..(k + 1) * obs_len) else {
+            continue; // a short payload is refused by its length check
+        };
+        // One pass over the row with no branch per value; the slow search
+        // below runs only for a row that holds a non-finite value.
+        if row.iter().fold(false, |any, &v| any | non_finite_bits(v)) {
+            let i = row.iter().position(|&v| non_finite_bits(v)).unwrap_or(0);
+            let d = obs_dim.max(1);
+            return Some(bad(
+                &format!("observation[node {}][{}]", i / d, i % d),
+                row[i],
+            ));
+        }
+    }
+    None
+}
+
 /// simulator → policy: header of one observation batch for all slots.
 #[derive(Clone, Copy, Debug, ZeroCopySend)]
 #[repr(C)]
@@ -482,6 +556,46 @@ pub const JOIN_PORTS: usize = 80;
 /// Longest simulator name and morphology name in a [`JoinRequest`], bytes.
 pub const NAME_LEN: usize = 64;
 
+/// The settings of every service of a run, one place for all sides: the
+/// first process to open a service creates it with these, and iceoryx2 lets
+/// a later one open it only if it offers at least what that one asks for.
+/// So a simulator that comes first must create with the same numbers
+/// (`docs/protocol.md`, "Service settings"; `runtime/tests/protocol_doc.rs`
+/// checks the document against these).
+pub mod service {
+    use super::JOIN_PORTS;
+
+    /// Samples kept for late subscribers: none.
+    pub const HISTORY_SIZE: usize = 0;
+    /// Samples a subscriber's buffer holds before the oldest is dropped.
+    pub const SUBSCRIBER_MAX_BUFFER_SIZE: usize = 4;
+    /// Samples a subscriber may hold at once.
+    pub const SUBSCRIBER_MAX_BORROWED_SAMPLES: usize = 2;
+    /// The fewest nodes a service has room for (iceoryx2's default).
+    pub const MIN_NODES: usize = 20;
+
+    /// Nodes a service with room for `publishers` and `subscribers` ports
+    /// has room for: every port's, plus as many for nodes that died and
+    /// are not removed yet, at least [`MIN_NODES`].
+    pub const fn max_nodes(publishers: usize, subscribers: usize) -> usize {
+        let n = 2 * (publishers + subscribers);
+        if n > MIN_NODES {
+            n
+        } else {
+            MIN_NODES
+        }
+    }
+
+    /// Publishers (and notifiers) of `join`: one per waiting simulator.
+    pub const JOIN_PUBLISHERS: usize = JOIN_PORTS;
+    /// Subscribers (and listeners) of `join/reply`: one per waiting simulator.
+    pub const REPLY_SUBSCRIBERS: usize = JOIN_PORTS;
+    /// Nodes of `join` and of `join/reply` (both services of each channel): 162.
+    pub const JOIN_MAX_NODES: usize = max_nodes(JOIN_PORTS, 1);
+    /// Nodes of every one-to-one channel (session, `params`, `returns`): 20.
+    pub const ONE_TO_ONE_MAX_NODES: usize = max_nodes(1, 1);
+}
+
 /// Flags of a [`JoinRequest`].
 pub mod join_flags {
     /// Started by `fgrl launch` (which restarts it when it dies); the policy
@@ -655,6 +769,27 @@ pub fn check_peer(what: &str, version: u32, fingerprint: u64) -> Result<(), Stri
         ));
     }
     Ok(())
+}
+
+/// Why a join request of `version` and `fingerprint` from simulator `name`
+/// is refused by run `run_id`, or `None` when both are this build's. A
+/// version that differs asks for a client of this version; the same version
+/// with another layout means the client's structs differ from this build's.
+pub fn version_refusal(name: &str, run_id: &str, version: u32, fingerprint: u64) -> Option<String> {
+    let theirs = format!(
+        "simulator {name:?} speaks fgrl protocol version {version} (layout {fingerprint:#018x}); run {run_id} speaks version {PROTOCOL_VERSION} (layout {LAYOUT_FINGERPRINT:#018x})"
+    );
+    if version != PROTOCOL_VERSION {
+        Some(format!(
+            "{theirs}: use a client of protocol version {PROTOCOL_VERSION}"
+        ))
+    } else if fingerprint != LAYOUT_FINGERPRINT {
+        Some(format!(
+            "{theirs}: same version, other layout: the simulator's structs (sizes, alignments or field offsets) or its MAX_SLOTS / MAX_LEVELS differ from this build's; mirror the layouts of docs/protocol.md exactly"
+        ))
+    } else {
+        None
+    }
 }
 
 const fn fnv1a(words: &[usize]) -> u64 {

@@ -247,3 +247,136 @@ fn constants_and_the_c_header_match_the_code() {
     }
     assert_eq!(checked, 7, "the C header's size checks");
 }
+
+/// Every place the prose names the protocol version says this build's.
+fn version_mentions(text: &str) -> Vec<(String, u32)> {
+    let patterns = [
+        "Protocol version described here: **",
+        "`version` = ",
+        "JoinRequest{version ",
+        "FGRL_PROTOCOL_VERSION ",
+    ];
+    let mut out = Vec::new();
+    for p in patterns {
+        for (at, _) in text.match_indices(p) {
+            let digits: String = text[at + p.len()..]
+                .chars()
+                .take_while(char::is_ascii_digit)
+                .collect();
+            if let Ok(v) = digits.parse() {
+                out.push((p.to_string(), v));
+            }
+        }
+    }
+    out
+}
+
+#[test]
+fn the_prose_names_one_protocol_version() {
+    let text = doc();
+    let found = version_mentions(&text);
+    // The title line, section 4 step 4, the outline and the C header.
+    assert!(found.len() >= 4, "{found:?}");
+    for (p, v) in &found {
+        assert_eq!(*v, PROTOCOL_VERSION, "`{p}{v}` in docs/protocol.md");
+    }
+    // The check fails on a stale version.
+    let stale = text.replacen(
+        &format!("`version` = {PROTOCOL_VERSION}"),
+        &format!("`version` = {}", PROTOCOL_VERSION - 1),
+        1,
+    );
+    assert!(version_mentions(&stale)
+        .iter()
+        .any(|(_, v)| *v != PROTOCOL_VERSION));
+}
+
+/// The rows of the "Service settings" table: setting → value.
+fn service_rows(text: &str) -> BTreeMap<String, String> {
+    let start = text
+        .find("### Service settings")
+        .expect("a Service settings section");
+    let end = start + text[start..].find("\n### ").unwrap_or(text.len() - start);
+    text[start..end]
+        .lines()
+        .filter_map(cells)
+        .filter(|c| c.len() == 2)
+        .map(|c| (c[0].clone(), c[1].clone()))
+        .collect()
+}
+
+fn check_service_settings(text: &str) -> Result<(), String> {
+    let rows = service_rows(text);
+    let get = |k: &str| rows.get(k).cloned().ok_or(format!("no row `{k}`"));
+    let first_number = |v: &str| -> Option<usize> {
+        v.split(|c: char| !c.is_ascii_digit())
+            .find(|w| !w.is_empty())
+            .and_then(|w| w.parse().ok())
+    };
+    let want = [
+        ("history size", service::HISTORY_SIZE),
+        (
+            "subscriber max buffer size",
+            service::SUBSCRIBER_MAX_BUFFER_SIZE,
+        ),
+        (
+            "subscriber max borrowed samples",
+            service::SUBSCRIBER_MAX_BORROWED_SAMPLES,
+        ),
+        ("max publishers", service::JOIN_PUBLISHERS),
+        ("max subscribers", service::REPLY_SUBSCRIBERS),
+        ("max nodes", service::JOIN_MAX_NODES),
+    ];
+    for (k, v) in want {
+        let row = get(k)?;
+        if first_number(&row) != Some(v) {
+            return Err(format!("`{k}`: the document says {row:?}, the code {v}"));
+        }
+    }
+    let nodes = get("max nodes")?;
+    let other = format!("{} for every other channel", service::ONE_TO_ONE_MAX_NODES);
+    if !nodes.contains(&other) {
+        return Err(format!("`max nodes`: {nodes:?} lacks {other:?}"));
+    }
+    for (channel, p, s) in [
+        ("join", service::JOIN_PUBLISHERS, 1),
+        ("join/reply", 1, service::REPLY_SUBSCRIBERS),
+    ] {
+        if service::max_nodes(p, s) != service::JOIN_MAX_NODES {
+            return Err(format!("{channel}: max nodes differ"));
+        }
+    }
+    // The channel table's port counts.
+    for line in text.lines().filter_map(cells) {
+        if line.len() == 6 && (line[0] == "join" || line[0] == "join/reply") {
+            let (p, s) = if line[0] == "join" {
+                (service::JOIN_PUBLISHERS, 1)
+            } else {
+                (1, service::REPLY_SUBSCRIBERS)
+            };
+            if line[4] != p.to_string() || line[5] != s.to_string() {
+                return Err(format!("channel {}: ports {:?}", line[0], &line[4..]));
+            }
+        }
+    }
+    Ok(())
+}
+
+#[test]
+fn the_service_settings_are_the_codes() {
+    let text = doc();
+    check_service_settings(&text).unwrap();
+    // The check fails on a wrong setting.
+    for (from, to) in [
+        ("| max nodes | 162", "| max nodes | 20"),
+        (
+            "| subscriber max buffer size | 4",
+            "| subscriber max buffer size | 8",
+        ),
+        ("| history size | 0", "| history size | 1"),
+    ] {
+        assert!(text.contains(from), "{from}");
+        let wrong = text.replacen(from, to, 1);
+        assert!(check_service_settings(&wrong).is_err(), "{to} passed");
+    }
+}
