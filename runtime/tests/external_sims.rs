@@ -373,3 +373,88 @@ fn without_a_run_id_the_example_says_how_to_give_one() {
         "{err}"
     );
 }
+
+/// The figures of a run served by one good simulator launched by fgrl.
+fn reference_figures(tmp: &Path) -> Vec<String> {
+    let mut sets = small();
+    sets.push(format!(
+        "processes.external.command=[{:?}]",
+        example_sim().to_str().unwrap()
+    ));
+    let mut run = launch(&run_id("ref"), &sets, &tmp.join("ref"));
+    ok(&mut run);
+    figures(&tmp.join("ref"), 3)
+}
+
+#[test]
+fn non_finite_values_drop_the_session_and_change_no_figure() {
+    let tmp = tempfile::tempdir().unwrap();
+    let reference = reference_figures(tmp.path());
+    for (field, value, shown) in [
+        ("reward", "nan", "reward = NaN"),
+        ("reward", "inf", "reward = inf"),
+        ("observation", "nan", "observation[node 0][0] = NaN"),
+        ("observation", "-inf", "observation[node 0][0] = -inf"),
+    ] {
+        // Two seats: a simulator that sends one bad value at its 30th step
+        // (in its first episodes), and a good one that joins after it.
+        let id = run_id(&format!("bad-{field}-{}", value.replace('-', "m")));
+        let mut sets = small();
+        sets.push("processes.external.count=2".into());
+        let dir = tmp.path().join(&id);
+        let mut run = launch(&id, &sets, &dir);
+        let bad_value = format!("--bad-value={value}");
+        let mut bad = sim(
+            &id,
+            &["--bad-value-at-step", "30", "--bad-field", field, &bad_value],
+        );
+        run.wait_for_line(&format!("(pid {}, 4 slots) joined", bad.child.id()));
+        let mut good = sim(&id, &[]);
+        let err = ok(&mut run);
+        ok(&mut good);
+        // The dropped simulator joins again; when the run ended before its
+        // new session opened, it waits to join a run that is over: stop it.
+        let t0 = Instant::now();
+        while bad.running() && t0.elapsed() < Duration::from_secs(2) {
+            std::thread::sleep(Duration::from_millis(20));
+        }
+        bad.signal(libc::SIGINT);
+        let (_, berr) = bad.wait();
+        assert!(berr.contains("--bad-value-at-step 30: sending"), "{berr}");
+        let lost = err
+            .lines()
+            .find(|l| l.contains("lost simulator"))
+            .unwrap_or_else(|| panic!("{field} = {value} was accepted:\n{err}"));
+        assert!(
+            lost.contains("(seat 0,") && lost.contains(&format!("sent {shown}")),
+            "the message names seat, slot, field and value: {lost}"
+        );
+        assert!(lost.contains("will run again"), "{lost}");
+        assert_eq!(
+            figures(&dir, 3),
+            reference,
+            "{field} = {value}: the figures differ from the undisturbed run"
+        );
+    }
+}
+
+#[test]
+fn a_simulator_started_before_the_run_joins_and_trains() {
+    let tmp = tempfile::tempdir().unwrap();
+    let id = run_id("early");
+    // The simulator comes first: it creates the join channels and waits.
+    let mut s = sim(&id, &[]);
+    let t0 = Instant::now();
+    while fgrl_runtime::ipc::count_nodes(&id).unwrap().0 == 0 {
+        assert!(s.running(), "{}", s.stderr());
+        assert!(t0.elapsed() < DEADLINE, "the simulator never came up");
+        std::thread::sleep(Duration::from_millis(10));
+    }
+    std::thread::sleep(Duration::from_secs(1));
+    assert!(s.running(), "the simulator gave up:\n{}", s.stderr());
+    let mut run = launch(&id, &small(), &tmp.path().join("run"));
+    let err = ok(&mut run);
+    assert!(err.contains("joined as seat 0"), "{err}");
+    ok(&mut s);
+    metrics(&tmp.path().join("run"), 3);
+}

@@ -455,3 +455,66 @@ fn wrong_simulators_are_refused_in_words_and_batches_serve_a_run() {
     }
     metrics(&out, 1);
 }
+
+/// Two Python simulators started by hand before the run: the first creates
+/// the join channels, with the protocol's service settings, and both wait;
+/// the run (its launched simulators taken off by
+/// `processes.external.command=none`) opens them, and they train it.
+#[test]
+fn python_simulators_started_before_the_run_join_and_train() {
+    let py = python();
+    let _one = one_run_at_a_time();
+    let tmp = tempfile::tempdir().unwrap();
+    let out = tmp.path().join("run");
+    let run_id = format!("pysim-early-{}", std::process::id());
+    let script = root().join("clients/python/examples/gymnasium_walker.py");
+    let mut sims: Vec<std::process::Child> = (0..2)
+        .map(|_| {
+            Command::new(py)
+                .arg(&script)
+                .args(["--slots", "4", "--join-timeout", "120", "--run-id", &run_id])
+                .env_remove("FGRL_RUN_ID")
+                .env_remove("FGRL_SEAT")
+                .env_remove("FGRL_MANAGED")
+                .stdin(Stdio::null())
+                .stdout(Stdio::null())
+                .stderr(Stdio::piped())
+                .spawn()
+                .unwrap()
+        })
+        .collect();
+    // Both are up (their nodes exist) before the run starts.
+    let t0 = Instant::now();
+    while fgrl_runtime::ipc::count_nodes(&run_id).unwrap().0 < 2 {
+        for s in &mut sims {
+            assert!(s.try_wait().unwrap().is_none(), "a simulator ended early");
+        }
+        assert!(
+            t0.elapsed() < Duration::from_secs(60),
+            "the simulators never came up"
+        );
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    std::thread::sleep(Duration::from_millis(500));
+    let run = launch(
+        &out,
+        &run_id,
+        &sets(2, 50, Some("processes.external.command=none".into())),
+        &[],
+    );
+    let (ok, err, _) = run.finish(Duration::from_secs(240));
+    let mut sim_err = String::new();
+    for mut s in sims {
+        let st = s.wait().unwrap();
+        let mut e = String::new();
+        s.stderr.take().unwrap().read_to_string(&mut e).ok();
+        assert!(st.success(), "a Python simulator failed ({st}):\n{e}");
+        sim_err += &e;
+    }
+    assert!(ok, "fgrl launch failed:\n{err}\n{sim_err}");
+    assert!(
+        err.contains("joined as seat 0") && err.contains("joined as seat 1"),
+        "{err}"
+    );
+    metrics(&out, 2);
+}

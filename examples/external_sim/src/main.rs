@@ -22,7 +22,7 @@ use fgrl_ipc::profiler::Profiler;
 use fgrl_ipc::protocol::{MAX_SLOTS, PROTOCOL_VERSION};
 use fgrl_sim::Env;
 
-use rendezvous::{ExitAfter, Rendezvous};
+use rendezvous::{BadValue, ExitAfter, Rendezvous};
 
 /// Serves the rendezvous task to an fgrl run started with
 /// `fgrl launch configs/external/rendezvous.toml`.
@@ -50,6 +50,17 @@ struct Args {
     /// of all slots together, in the middle of an episode.
     #[arg(long, value_name = "S")]
     exit_after_steps: Option<u64>,
+    /// TEST ONLY: at the S-th environment step of all slots together, send
+    /// a bad value once (`--bad-value` and `--bad-field`); the run must drop
+    /// this session and run its episodes again.
+    #[arg(long, value_name = "S")]
+    bad_value_at_step: Option<u64>,
+    /// TEST ONLY: the bad value: nan, inf or -inf.
+    #[arg(long, default_value = "nan")]
+    bad_value: String,
+    /// TEST ONLY: where the bad value goes: reward or observation.
+    #[arg(long, default_value = "reward")]
+    bad_field: String,
 }
 
 const ME: &str = "fgrl-external-sim";
@@ -80,13 +91,40 @@ fn run(args: Args) -> i32 {
         steps: Arc::new(AtomicU64::new(0)),
         limit,
     });
+    let bad_value = match args.bad_value_at_step {
+        None => None,
+        Some(at) => {
+            let value = match args.bad_value.as_str() {
+                "nan" => f32::NAN,
+                "inf" => f32::INFINITY,
+                "-inf" => f32::NEG_INFINITY,
+                other => {
+                    eprintln!("{ME}: --bad-value {other:?}: use nan, inf or -inf");
+                    return 1;
+                }
+            };
+            let reward = match args.bad_field.as_str() {
+                "reward" => true,
+                "observation" => false,
+                other => {
+                    eprintln!("{ME}: --bad-field {other:?}: use reward or observation");
+                    return 1;
+                }
+            };
+            Some(BadValue {
+                steps: Arc::new(AtomicU64::new(0)),
+                at,
+                reward,
+                value,
+            })
+        }
+    };
     let mut envs: Vec<Box<dyn Env>> = (0..args.slots)
         .map(|_| {
-            Box::new(Rendezvous::new(
-                args.nodes,
-                args.obs_dim_extra,
-                exit_after.clone(),
-            )) as Box<dyn Env>
+            Box::new(
+                Rendezvous::new(args.nodes, args.obs_dim_extra, exit_after.clone())
+                    .with_bad_value(bad_value.clone()),
+            ) as Box<dyn Env>
         })
         .collect();
     let spec = envs[0].spec().clone();

@@ -51,6 +51,21 @@ pub struct ExitAfter {
     pub limit: u64,
 }
 
+/// A bad value sent once (test knob `--bad-value-at-step`): at the
+/// `at`-th environment step of the process (all slots together), the
+/// reward or the first observation value is replaced by `value`.
+#[derive(Clone, Debug)]
+pub struct BadValue {
+    /// Steps taken so far by all slots.
+    pub steps: Arc<AtomicU64>,
+    /// The step that sends the bad value.
+    pub at: u64,
+    /// True: the reward; false: the observation of node 0, value 0.
+    pub reward: bool,
+    /// NaN or an infinity.
+    pub value: f32,
+}
+
 /// One rendezvous environment (one slot).
 pub struct Rendezvous {
     spec: EnvSpec,
@@ -60,6 +75,7 @@ pub struct Rendezvous {
     vel: Vec<[f32; 2]>,
     t: usize,
     exit_after: Option<ExitAfter>,
+    bad_value: Option<BadValue>,
 }
 
 /// The agent graph: nodes `n0..n{N-1}`, chain edges `(i, i + 1)`.
@@ -98,7 +114,14 @@ impl Rendezvous {
             vel: vec![[0.0; 2]; nodes],
             t: 0,
             exit_after,
+            bad_value: None,
         }
+    }
+
+    /// Sends `bad` once (see [`BadValue`]).
+    pub fn with_bad_value(mut self, bad: Option<BadValue>) -> Self {
+        self.bad_value = bad;
+        self
     }
 
     fn centroid(&self) -> [f32; 2] {
@@ -195,8 +218,24 @@ impl Env for Rendezvous {
         }
         self.t += 1;
         let n = self.pos.len() as f32;
-        let reward = -self.spread() - ACTION_COST * effort / n;
+        let mut reward = -self.spread() - ACTION_COST * effort / n;
         self.write_obs(obs);
+        if let Some(b) = &self.bad_value {
+            if b.steps.fetch_add(1, Ordering::Relaxed) + 1 == b.at {
+                eprintln!(
+                    "fgrl-external-sim: --bad-value-at-step {}: sending {} as the {} (step {} of an episode)",
+                    b.at,
+                    b.value,
+                    if b.reward { "reward" } else { "observation[node 0][0]" },
+                    self.t
+                );
+                if b.reward {
+                    reward = b.value;
+                } else {
+                    obs[0] = b.value;
+                }
+            }
+        }
         StepOutcome {
             reward,
             terminated: false,
