@@ -406,7 +406,13 @@ fn non_finite_values_drop_the_session_and_change_no_figure() {
         let bad_value = format!("--bad-value={value}");
         let mut bad = sim(
             &id,
-            &["--bad-value-at-step", "30", "--bad-field", field, &bad_value],
+            &[
+                "--bad-value-at-step",
+                "30",
+                "--bad-field",
+                field,
+                &bad_value,
+            ],
         );
         run.wait_for_line(&format!("(pid {}, 4 slots) joined", bad.child.id()));
         let mut good = sim(&id, &[]);
@@ -445,7 +451,7 @@ fn a_simulator_started_before_the_run_joins_and_trains() {
     // The simulator comes first: it creates the join channels and waits.
     let mut s = sim(&id, &[]);
     let t0 = Instant::now();
-    while fgrl_runtime::ipc::count_nodes(&id).unwrap().0 == 0 {
+    while fgrl_ipc::count_nodes(&id).unwrap().0 == 0 {
         assert!(s.running(), "{}", s.stderr());
         assert!(t0.elapsed() < DEADLINE, "the simulator never came up");
         std::thread::sleep(Duration::from_millis(10));

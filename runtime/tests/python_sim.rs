@@ -485,7 +485,7 @@ fn python_simulators_started_before_the_run_join_and_train() {
         .collect();
     // Both are up (their nodes exist) before the run starts.
     let t0 = Instant::now();
-    while fgrl_runtime::ipc::count_nodes(&run_id).unwrap().0 < 2 {
+    while fgrl_ipc::count_nodes(&run_id).unwrap().0 < 2 {
         for s in &mut sims {
             assert!(s.try_wait().unwrap().is_none(), "a simulator ended early");
         }
