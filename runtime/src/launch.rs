@@ -272,8 +272,8 @@ fn describe(status: &ExitStatus) -> String {
 
 fn terminate(children: &mut [Running]) {
     for c in children.iter_mut().filter(|c| c.status.is_none()) {
-        // SAFETY: kill(2) on the pid of a child we spawned and have not reaped.
-        unsafe { libc::kill(c.child.id() as libc::pid_t, libc::SIGTERM) };
+        // A child we spawned and have not reaped; it may have just exited.
+        let _ = crate::signal::kill(c.child.id(), libc::SIGTERM);
     }
     let t0 = Instant::now();
     while children.iter().any(|c| c.status.is_none()) {

@@ -38,6 +38,7 @@ pub mod report;
 pub mod roles;
 pub mod rollout;
 pub mod sensitivity;
+pub mod signal;
 pub mod sweep;
 pub mod tensorboard;
 pub mod train;

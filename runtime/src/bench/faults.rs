@@ -90,10 +90,8 @@ impl Watched {
         let pid = self
             .pid_of(words)
             .with_context(|| format!("no child {words:?}"))?;
-        // SAFETY: kill(2) on a child of the launcher this bench started.
-        if unsafe { libc::kill(pid as libc::pid_t, libc::SIGKILL) } != 0 {
-            bail!("kill {pid}: {}", std::io::Error::last_os_error());
-        }
+        // A child of the launcher this bench started.
+        crate::signal::kill(pid, libc::SIGKILL).with_context(|| format!("kill {pid}"))?;
         Ok(())
     }
 }

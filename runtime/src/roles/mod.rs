@@ -1,0 +1,139 @@
+//! The role processes of the multi-process runtime: `fgrl sim`, `fgrl policy`
+//! and `fgrl trainer`, each joined to one run by `--run-id`.
+//!
+//! * A **simulator** owns `processes.sim.slots` environments. It blocks until
+//!   an action batch arrives, carries out every slot's command (reset with a
+//!   seed, step with the slot's action row, or idle) and answers with one
+//!   observation batch for all its slots.
+//! * The **policy** ([`policy`]) owns the `Policy`, one `PolicyState` and
+//!   one `LevelReturns` per slot of every simulator. It turns parameter batches
+//!   from the trainer into episode jobs, hands them to free slots, computes
+//!   actions for one simulator while the others step, and sends the returns
+//!   of the whole batch to the trainer in job order. Its control thread
+//!   handles joins, parameter batches, liveness and returns; each of its
+//!   `processes.policy.threads` lanes serves the simulators of its seats
+//!   (seat mod lanes) on its own iceoryx2 node and computes their actions
+//!   itself, so a simulator's batch never waits for a thread hand-over. With
+//!   a lane per core, lane `k` and its launched simulators are pinned to CPU
+//!   `k`: their wake-ups stay on one CPU. Who runs what is decided by a
+//!   state machine without I/O ([`policy::scheduler`]), shared under a lock
+//!   held only to hand jobs out and record them.
+//! * The **trainer** ([`trainer`]) is the in-process `Experiment` (run
+//!   folder, metrics, checkpoints, resume) whose episodes run through
+//!   [`IpcRunner`].
+
+pub mod policy;
+pub mod sim;
+pub mod trainer;
+
+pub use policy::run_policy;
+pub use sim::run_sim;
+pub use trainer::{run_trainer, IpcRunner, TrainerStart};
+
+use std::time::Duration;
+
+use fgrl_ipc::client::ClientError;
+use fgrl_ipc::IpcError;
+
+use crate::processes::GraphError;
+use crate::rollout::SetupError;
+use crate::train::TrainError;
+
+/// How long a process waits for its peers to appear at start-up.
+pub const STARTUP_TIMEOUT: Duration = Duration::from_secs(120);
+
+/// Errors of a role process.
+#[derive(Debug, thiserror::Error)]
+pub enum RoleError {
+    /// The config could not be read.
+    #[error(transparent)]
+    Config(#[from] crate::config::ConfigError),
+    /// The process graph is not valid.
+    #[error(transparent)]
+    Graph(#[from] GraphError),
+    /// Building environments or the policy failed.
+    #[error(transparent)]
+    Setup(#[from] SetupError),
+    /// The data plane failed.
+    #[error(transparent)]
+    Ipc(#[from] IpcError),
+    /// Training failed.
+    #[error(transparent)]
+    Train(#[from] TrainError),
+    /// A setting does not fit.
+    #[error("{0}")]
+    Invalid(String),
+    /// The simulator could not serve the run.
+    #[error(transparent)]
+    Client(#[from] ClientError),
+    /// The run waited for simulators in vain.
+    #[error("{0}")]
+    NoSimulator(String),
+    /// An episode sent non-finite values wherever it ran.
+    #[error("{0}")]
+    NonFinite(String),
+}
+
+impl RoleError {
+    /// True when starting the process again cannot help: the config, the
+    /// environment or a peer's declaration is wrong, or the run waited for
+    /// simulators in vain (`fgrl launch` then stops the run instead of
+    /// restarting the process).
+    pub fn is_fatal(&self) -> bool {
+        if let RoleError::Train(e) = self {
+            return e.is_fatal();
+        }
+        matches!(
+            self,
+            RoleError::Config(_)
+                | RoleError::Graph(_)
+                | RoleError::Setup(_)
+                | RoleError::Invalid(_)
+                | RoleError::NoSimulator(_)
+                | RoleError::NonFinite(_)
+                | RoleError::Client(ClientError::Refused { .. })
+                | RoleError::Client(ClientError::Invalid(_))
+        )
+    }
+
+    /// True when the process was stopped by SIGINT/SIGTERM.
+    pub fn is_stop(&self) -> bool {
+        matches!(
+            self,
+            RoleError::Ipc(IpcError::Stopped) | RoleError::Train(TrainError::Interrupted)
+        )
+    }
+}
+
+pub(crate) fn protocol(e: String) -> IpcError {
+    IpcError::Protocol(e)
+}
+
+/// The CPU a policy lane, and the launched simulators it serves, run on when
+/// `processes.policy.pin` is in effect ([`ProcessGraph::pins`]): lane `k` on
+/// CPU `k mod cores`, and the simulator of seat `s` on its lane's CPU. A simulator and the thread that computes its
+/// actions then wake each other on one CPU (cheap), not across CPUs.
+pub fn sim_cpu(seat: usize, lanes: usize) -> usize {
+    lane_cpu(seat % lanes.max(1))
+}
+
+pub(crate) fn lane_cpu(lane: usize) -> usize {
+    lane % std::thread::available_parallelism().map_or(1, |n| n.get())
+}
+
+/// Pins the calling thread to `cpu` (best effort: a failure is reported).
+pub fn pin_to_cpu(cpu: usize, who: &str) {
+    // SAFETY: cpu_set_t is plain data, zeroed is the empty set; CPU_SET and
+    // sched_setaffinity get a pointer to it and its size, pid 0 is this thread.
+    let rc = unsafe {
+        let mut set: libc::cpu_set_t = std::mem::zeroed();
+        libc::CPU_SET(cpu, &mut set);
+        libc::sched_setaffinity(0, std::mem::size_of::<libc::cpu_set_t>(), &set)
+    };
+    if rc != 0 {
+        eprintln!(
+            "fgrl {who}: could not pin to CPU {cpu}: {}",
+            std::io::Error::last_os_error()
+        );
+    }
+}

@@ -1,0 +1,386 @@
+//! `fgrl trainer`: the in-process [`Experiment`] (run folder, metrics,
+//! checkpoints, resume) whose episodes run on the policy and simulator
+//! processes through [`IpcRunner`].
+
+use std::path::PathBuf;
+use std::sync::atomic::AtomicBool;
+use std::time::{Duration, Instant};
+
+use fgrl_ipc::channels;
+use fgrl_ipc::client::stats_from_wire;
+use fgrl_ipc::profiler::{Hop, Profiler};
+use fgrl_ipc::protocol::{
+    check_peer, now_ns, random_id, returns_kind, EpisodeReturn, ParamsHeader, Phase, ReturnsHeader,
+    MAX_LEVELS,
+};
+use fgrl_ipc::{IpcError, Receiver, RunNode, Sender, Waiter, Wake, LIVENESS_TICK};
+
+use super::RoleError;
+use crate::config::RunConfig;
+use crate::metrics::GenerationRecord;
+use crate::processes::ProcessGraph;
+use crate::rollout::EpisodeResult;
+use crate::train::{BatchPhase, EpisodeBatch, EpisodeRunner, Experiment, TrainError};
+
+/// Runs an [`Experiment`]'s episode batches on the policy and simulator
+/// processes: one `params` sample out, one `returns` sample back per batch.
+///
+/// The batch is sent again until the policy acknowledges it (a hello naming
+/// it), and again whenever a policy with another session says hello (the
+/// policy was restarted and lost it), so a policy crash costs the batch's
+/// episodes, never the generation.
+pub struct IpcRunner {
+    node: RunNode,
+    params_tx: Sender<f32, ParamsHeader>,
+    returns_rx: Receiver<EpisodeReturn, ReturnsHeader>,
+    waiter: Waiter,
+    sizes: Vec<usize>,
+    prof: Profiler,
+    checkpoint_every: u64,
+    session: u64,
+    policy_wait: Duration,
+}
+
+/// How long the trainer waits for the policy to acknowledge a batch before it sends it again.
+pub const ACK_TIMEOUT: Duration = Duration::from_secs(1);
+
+impl IpcRunner {
+    /// Joins the run and waits up to `policy_wait` for the policy process to
+    /// appear (and, later, for it to come back when it went away); the latency
+    /// counters go to `profile_dir` every `checkpoint_every` generations and at the end.
+    pub fn connect(
+        node: RunNode,
+        sizes: Vec<usize>,
+        profile_dir: Option<PathBuf>,
+        checkpoint_every: u64,
+        policy_wait: Duration,
+    ) -> Result<Self, IpcError> {
+        if sizes.len() > MAX_LEVELS {
+            return Err(IpcError::Protocol(format!(
+                "{} levels; the protocol carries at most {MAX_LEVELS}",
+                sizes.len()
+            )));
+        }
+        let returns_rx = node.receiver::<EpisodeReturn, ReturnsHeader>(channels::RETURNS)?;
+        let total: usize = sizes.iter().sum();
+        let params_tx = node.sender::<f32, ParamsHeader>(channels::PARAMS, total * 8)?;
+        params_tx.wait_connected(&node, policy_wait)?;
+        Ok(IpcRunner {
+            node,
+            params_tx,
+            returns_rx,
+            waiter: Waiter::new()?,
+            sizes,
+            prof: Profiler::new("trainer", 0, profile_dir),
+            checkpoint_every: checkpoint_every.max(1),
+            session: random_id(),
+            policy_wait,
+        })
+    }
+
+    fn header(&self, phase: Phase) -> ParamsHeader {
+        let mut h = ParamsHeader {
+            phase: phase as u32,
+            num_levels: self.sizes.len() as u32,
+            trainer_session: self.session,
+            ..ParamsHeader::default()
+        };
+        for (d, &s) in h.level_sizes.iter_mut().zip(&self.sizes) {
+            *d = s as u32;
+        }
+        h
+    }
+
+    fn send_batch(&self, sets: &[&Vec<Vec<f32>>], h: &mut ParamsHeader) -> Result<(), IpcError> {
+        let set_len = h.set_len();
+        self.params_tx.send(sets.len() * set_len, |out| {
+            let mut at = 0;
+            for level in sets.iter().copied().flatten() {
+                out[at..at + level.len()].copy_from_slice(level);
+                at += level.len();
+            }
+            h.sent_ns = now_ns();
+            *h
+        })
+    }
+
+    /// Runs `batch`, led by the evaluation `lead` of the previous
+    /// generation's means when given; the results of every job, the lead's first.
+    fn run_batch(
+        &mut self,
+        batch: &EpisodeBatch,
+        lead: Option<&EpisodeBatch>,
+    ) -> Result<Vec<EpisodeResult>, IpcError> {
+        let phase = match batch.phase {
+            BatchPhase::Train => Phase::Train,
+            BatchPhase::Eval => Phase::Eval,
+        };
+        let mut h = self.header(phase);
+        h.generation = batch.generation;
+        h.run_seed = batch.run_seed;
+        h.common_seeds = batch.common_seeds as u32;
+        h.num_sets = batch.param_sets.len() as u32;
+        h.episodes_per_set = batch.episodes_per_set as u32;
+        if let Some(e) = lead {
+            let fits = phase == Phase::Train
+                && e.phase == BatchPhase::Eval
+                && e.param_sets.len() == 1
+                && e.generation + 1 == batch.generation
+                && e.run_seed == batch.run_seed
+                && e.num_jobs() > 0;
+            if !fits {
+                return Err(IpcError::Protocol(format!(
+                    "an evaluation of generation {} cannot lead the training batch of generation {}",
+                    e.generation, batch.generation
+                )));
+            }
+            h.lead_eval_episodes = e.num_jobs() as u32;
+        }
+        if phase == Phase::Train && batch.generation.is_multiple_of(self.checkpoint_every) {
+            self.prof.write();
+        }
+        let sets: Vec<&Vec<Vec<f32>>> = lead
+            .iter()
+            .flat_map(|e| e.param_sets.iter())
+            .chain(batch.param_sets.iter())
+            .collect();
+        for set in &sets {
+            let lens: Vec<usize> = set.iter().map(|p| p.len()).collect();
+            if lens != self.sizes {
+                return Err(IpcError::Protocol(format!(
+                    "parameter set of sizes {lens:?}, expected {:?}",
+                    self.sizes
+                )));
+            }
+        }
+        self.send_batch(&sets, &mut h)?;
+        let first_sent_ns = h.sent_ns;
+        let mut sent_at = Instant::now();
+        let mut acked_by: Option<u64> = None;
+        let mut policy_missing: Option<Instant> = None;
+        let mut policy_lost = false;
+        loop {
+            while let Some(sample) = self.returns_rx.try_receive()? {
+                let recv_ns = now_ns();
+                let rh = *sample.user_header();
+                check_peer(self.returns_rx.channel(), rh.version, rh.fingerprint)
+                    .map_err(IpcError::Protocol)?;
+                let ours = rh.trainer_session == h.trainer_session
+                    && rh.generation == h.generation
+                    && rh.phase == h.phase;
+                if rh.kind == returns_kind::HELLO {
+                    if rh.has_batch != 0 && ours {
+                        acked_by = Some(rh.policy_session);
+                    } else if acked_by.is_some_and(|p| p != rh.policy_session) {
+                        eprintln!(
+                            "fgrl trainer: the policy process was restarted; sending generation {} again",
+                            h.generation
+                        );
+                        self.send_batch(&sets, &mut h)?;
+                        sent_at = Instant::now();
+                        acked_by = None;
+                    }
+                    continue;
+                }
+                if !ours {
+                    continue; // returns of a batch of an earlier trainer process
+                }
+                let g = h.generation;
+                self.prof
+                    .record(Hop::ReturnsToTrainer, rh.sent_ns, recv_ns, 0, g);
+                self.prof.record(Hop::Batch, first_sent_ns, recv_ns, 0, g);
+                if rh.num_episodes as usize != h.num_jobs()
+                    || sample.payload().len() != h.num_jobs()
+                {
+                    return Err(IpcError::Protocol(format!(
+                        "returns of generation {} phase {} with {} episodes; expected {}",
+                        rh.generation,
+                        rh.phase,
+                        rh.num_episodes,
+                        h.num_jobs()
+                    )));
+                }
+                let levels = self.sizes.len();
+                return sample
+                    .payload()
+                    .iter()
+                    .enumerate()
+                    .map(|(j, r)| {
+                        let want = h.job(j).tag;
+                        if r.tag != want {
+                            return Err(IpcError::Protocol(format!(
+                                "returns: job {j} holds {:?}, expected {want:?}",
+                                r.tag
+                            )));
+                        }
+                        Ok(EpisodeResult {
+                            returns: r.returns[..levels].to_vec(),
+                            steps: r.steps,
+                            stats: stats_from_wire(r.flags, r.success, r.nmi),
+                        })
+                    })
+                    .collect();
+            }
+            if acked_by.is_none() && sent_at.elapsed() > ACK_TIMEOUT && self.params_tx.connected() {
+                if std::mem::take(&mut policy_lost) {
+                    eprintln!(
+                        "fgrl trainer: the policy process was restarted; sending generation {} again",
+                        h.generation
+                    );
+                } else {
+                    eprintln!(
+                        "fgrl trainer: no policy process acknowledged generation {} within {:.0} s; sending generation {} again",
+                        h.generation,
+                        ACK_TIMEOUT.as_secs_f64(),
+                        h.generation
+                    );
+                }
+                self.send_batch(&sets, &mut h)?;
+                sent_at = Instant::now();
+            }
+            if self
+                .waiter
+                .wait(&[self.returns_rx.listener()], LIVENESS_TICK)?
+                == Wake::Tick
+            {
+                // A killed policy's ports linger until its node is removed.
+                self.node.reap_dead()?;
+                if self.params_tx.connected() {
+                    policy_missing = None;
+                } else {
+                    acked_by = None;
+                    policy_lost = true;
+                    let t = *policy_missing.get_or_insert_with(Instant::now);
+                    if t.elapsed() > self.policy_wait {
+                        return Err(IpcError::PeerGone(format!(
+                            "no policy process for {:.0} s (processes.trainer.policy_wait)",
+                            self.policy_wait.as_secs_f64()
+                        )));
+                    }
+                }
+            }
+        }
+    }
+
+    /// Tells the policy (and through it every simulator) that the run is over.
+    pub fn shutdown(&mut self) -> Result<(), IpcError> {
+        self.prof.write();
+        let h = self.header(Phase::Shutdown);
+        self.params_tx.send(0, |_| h)?;
+        // Give the policy a moment to forward it before our node goes away.
+        self.node.sleep(Duration::from_millis(20)).ok();
+        Ok(())
+    }
+}
+
+impl EpisodeRunner for IpcRunner {
+    fn run(&mut self, batch: &EpisodeBatch) -> Result<Vec<EpisodeResult>, TrainError> {
+        self.run_batch(batch, None).map_err(runner_error)
+    }
+    /// One batch on the wire: the training batch led by the evaluation
+    /// ([`ParamsHeader::lead_eval_episodes`]).
+    fn run_with_eval(
+        &mut self,
+        eval: &EpisodeBatch,
+        train: &EpisodeBatch,
+    ) -> Result<(Vec<EpisodeResult>, Vec<EpisodeResult>), TrainError> {
+        let mut all = self.run_batch(train, Some(eval)).map_err(runner_error)?;
+        let train_results = all.split_off(eval.num_jobs());
+        Ok((all, train_results))
+    }
+    fn finish(&mut self) {
+        if let Err(e) = self.shutdown() {
+            eprintln!("fgrl trainer: could not tell the other processes to stop: {e}");
+        }
+    }
+}
+
+fn runner_error(e: IpcError) -> TrainError {
+    match e {
+        IpcError::Stopped => TrainError::Interrupted,
+        e => TrainError::Runner(e.to_string()),
+    }
+}
+
+/// How the trainer process starts.
+pub enum TrainerStart {
+    /// A new run in `dir`.
+    New {
+        /// The resolved config.
+        config: Box<RunConfig>,
+        /// Run folder.
+        dir: PathBuf,
+    },
+    /// Continue the run in `dir`.
+    Resume {
+        /// Run folder.
+        dir: PathBuf,
+        /// New generation target.
+        generations: Option<u64>,
+    },
+}
+
+/// Runs the trainer process; returns true when the target generation was
+/// reached, false when a signal stopped it (the run folder says `interrupted`).
+pub fn run_trainer(
+    run_id: &str,
+    start: TrainerStart,
+    mut observe: impl FnMut(&GenerationRecord, u64),
+) -> Result<bool, RoleError> {
+    let (mut exp, graph) = match start {
+        TrainerStart::New { config, dir } => {
+            let graph = ProcessGraph::from_config(&config)?;
+            (Experiment::create(*config, &dir)?, graph)
+        }
+        TrainerStart::Resume { dir, generations } => {
+            let exp = Experiment::resume(&dir, generations)?;
+            let graph = ProcessGraph::from_config(exp.config())?;
+            (exp, graph)
+        }
+    };
+    let node = RunNode::open(run_id, "trainer")?;
+    let runner = match IpcRunner::connect(
+        node,
+        exp.policy().param_counts(),
+        Some(exp.run_dir().join(fgrl_ipc::profiler::DIR)),
+        exp.config().run.checkpoint_every,
+        graph.policy_wait,
+    ) {
+        Ok(r) => r,
+        Err(IpcError::Stopped) => {
+            exp.mark_interrupted()?;
+            return Ok(false);
+        }
+        Err(e) => {
+            exp.mark_interrupted()?;
+            return Err(e.into());
+        }
+    };
+    exp.set_runner(Box::new(runner));
+    let target = exp.config().run.generation_limit();
+    let never = AtomicBool::new(false);
+    let result = exp.run(&never, |r| observe(r, target));
+    // The others stop with the run: when it is over, or stopped for a reason
+    // a restart cannot fix. A trainer that fails otherwise is restarted by
+    // `fgrl launch` and needs the policy and the simulators as they are.
+    let ends_run = match &result {
+        Ok(_) | Err(TrainError::Interrupted) => true,
+        Err(e) => e.is_fatal(),
+    };
+    if let Some(mut r) = exp.take_runner() {
+        if ends_run {
+            r.finish();
+        }
+    }
+    match result {
+        Ok(done) => Ok(done),
+        Err(TrainError::Interrupted) => {
+            exp.mark_interrupted()?;
+            Ok(false)
+        }
+        Err(e) => {
+            exp.mark_interrupted().ok();
+            Err(e.into())
+        }
+    }
+}
