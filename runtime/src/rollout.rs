@@ -149,14 +149,101 @@ pub struct StepView<'a> {
     pub r_int: &'a [f32],
 }
 
-/// Reusable buffers of one slot.
+/// What an episode does after a step ([`EpisodeCursor::record`]).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Next {
+    /// It goes on: compute the next actions ([`EpisodeCursor::act`]).
+    Act,
+    /// It is over: its returns are final.
+    Done,
+}
+
+/// The policy's side of one episode, wherever its environment runs: the
+/// in-process slots ([`Slot`]) and the policy process's lanes both drive
+/// it, so an episode means the same thing in `fgrl train` and `fgrl launch`.
+///
+/// The sequence: [`EpisodeCursor::begin`] (with the environment's reset),
+/// then per step [`EpisodeCursor::act`] → the environment steps →
+/// [`EpisodeCursor::record`] with the observation after the step, until
+/// `record` says [`Next::Done`].
+pub struct EpisodeCursor {
+    state: PolicyState,
+    returns: LevelReturns,
+    r_int: Vec<f32>,
+}
+
+impl EpisodeCursor {
+    /// A cursor for `policy`'s episodes.
+    pub fn new(policy: &Policy) -> Self {
+        EpisodeCursor {
+            state: policy.new_state(),
+            returns: LevelReturns::new(policy.num_levels()),
+            r_int: vec![0.0; policy.num_levels()],
+        }
+    }
+
+    /// Starts an episode: returns and intrinsic rewards zeroed, the policy
+    /// state reset.
+    pub fn begin(&mut self, policy: &Policy) {
+        self.returns.clear();
+        self.r_int.fill(0.0);
+        policy.reset(&mut self.state);
+    }
+
+    /// The actions for observation `obs` (written into `actions`).
+    pub fn act(&mut self, policy: &Policy, params: &[&[f32]], obs: &[f32], actions: &mut [f32]) {
+        policy.act(params, obs, &mut self.state, actions);
+    }
+
+    /// Records a step: `obs` is the observation after it, `r_ext` its
+    /// extrinsic reward; the levels' intrinsic rewards are computed from
+    /// `obs` (feudal models with `reward.intrinsic`). [`Next::Done`] when
+    /// the step ended the episode (`terminated` or `truncated`).
+    #[allow(clippy::too_many_arguments)]
+    pub fn record(
+        &mut self,
+        policy: &Policy,
+        reward: &RewardConfig,
+        params: &[&[f32]],
+        obs: &[f32],
+        r_ext: f32,
+        terminated: bool,
+        truncated: bool,
+    ) -> Next {
+        if policy.is_feudal() && reward.intrinsic {
+            policy.intrinsic(params, reward.kind, obs, &mut self.state, &mut self.r_int);
+        }
+        self.returns
+            .add_step(reward, r_ext, &self.r_int, terminated);
+        if terminated || truncated {
+            Next::Done
+        } else {
+            Next::Act
+        }
+    }
+
+    /// Each level's return and the steps so far.
+    pub fn returns(&self) -> &LevelReturns {
+        &self.returns
+    }
+
+    /// The policy state (its goals are those the last actions were chosen with).
+    pub fn state(&self) -> &PolicyState {
+        &self.state
+    }
+
+    /// The intrinsic reward of each level below the top for the last step.
+    pub fn r_int(&self) -> &[f32] {
+        &self.r_int
+    }
+}
+
+/// Reusable buffers of one slot: an environment and an [`EpisodeCursor`].
 pub struct Slot {
     env: Box<dyn Env>,
-    state: PolicyState,
+    cursor: EpisodeCursor,
     obs: Vec<f32>,
     actions: Vec<f32>,
-    r_int: Vec<f32>,
-    returns: LevelReturns,
 }
 
 impl Slot {
@@ -167,9 +254,7 @@ impl Slot {
         Slot {
             obs: vec![0.0; spec.obs_len()],
             actions: vec![0.0; spec.action_len()],
-            r_int: vec![0.0; policy.num_levels()],
-            returns: LevelReturns::new(policy.num_levels()),
-            state: policy.new_state(),
+            cursor: EpisodeCursor::new(policy),
             env,
         }
     }
@@ -195,50 +280,46 @@ impl Slot {
         seed: u64,
         mut observe: impl FnMut(&StepView),
     ) -> EpisodeResult {
-        self.returns.clear();
-        self.r_int.fill(0.0);
-        policy.reset(&mut self.state);
+        let c = &mut self.cursor;
+        c.begin(policy);
         self.env.reset(seed, &mut self.obs);
         observe(&StepView {
             step: None,
             env: &*self.env,
             obs: &self.obs,
-            policy: &self.state,
+            policy: c.state(),
             actions: &self.actions,
             outcome: StepOutcome::default(),
-            r_int: &self.r_int,
+            r_int: c.r_int(),
         });
-        let feudal = policy.is_feudal() && reward.intrinsic;
         loop {
-            policy.act(params, &self.obs, &mut self.state, &mut self.actions);
+            c.act(policy, params, &self.obs, &mut self.actions);
             let out = self.env.step(&self.actions, &mut self.obs);
-            if feudal {
-                policy.intrinsic(
-                    params,
-                    reward.kind,
-                    &self.obs,
-                    &mut self.state,
-                    &mut self.r_int,
-                );
-            }
-            self.returns
-                .add_step(reward, out.reward, &self.r_int, out.terminated);
+            let next = c.record(
+                policy,
+                reward,
+                params,
+                &self.obs,
+                out.reward,
+                out.terminated,
+                out.truncated,
+            );
             observe(&StepView {
-                step: Some(self.returns.steps - 1),
+                step: Some(c.returns().steps - 1),
                 env: &*self.env,
                 obs: &self.obs,
-                policy: &self.state,
+                policy: c.state(),
                 actions: &self.actions,
                 outcome: out,
-                r_int: &self.r_int,
+                r_int: c.r_int(),
             });
-            if out.done() {
+            if next == Next::Done {
                 break;
             }
         }
         EpisodeResult {
-            returns: self.returns.returns.clone(),
-            steps: self.returns.steps,
+            returns: c.returns().returns.clone(),
+            steps: c.returns().steps,
             stats: self.env.episode_stats(),
         }
     }

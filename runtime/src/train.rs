@@ -26,7 +26,7 @@ use fgrl_trainer::{
 use crate::config::RunConfig;
 use crate::metrics::{median_sorted, GenerationRecord, MetricsCsv, StageTimes};
 use crate::rollout::{build_hierarchy, EnvPrototype, EpisodeResult, SetupError, Slot};
-use fgrl_ipc::seeds::{batch_episode_seed, mix_seed};
+use fgrl_ipc::seeds::{batch_job, mix_seed};
 
 /// Errors of a training run.
 #[derive(Debug, thiserror::Error)]
@@ -217,9 +217,8 @@ pub enum BatchPhase {
 }
 
 /// A batch of episodes of one generation: job `j` runs parameter set
-/// `j / episodes_per_set`, episode `j % episodes_per_set`, with the seed
-/// [`fgrl_ipc::seeds::train_episode_seed`] (training) or
-/// [`fgrl_ipc::seeds::eval_episode_seed`] (evaluation).
+/// `j / episodes_per_set`, episode `j % episodes_per_set`, with the seed of
+/// [`fgrl_ipc::seeds::batch_job`] (the policy process's mapping too).
 pub struct EpisodeBatch<'a> {
     /// Generation index.
     pub generation: u64,
@@ -243,17 +242,13 @@ impl EpisodeBatch<'_> {
 
     /// The parameter set and the episode seed of job `j`.
     pub fn job(&self, j: usize) -> (usize, u64) {
-        let (set, episode) = (
-            j / self.episodes_per_set,
-            (j % self.episodes_per_set) as u64,
-        );
-        let seed = batch_episode_seed(
+        let (set, _, seed) = batch_job(
             self.run_seed,
             self.generation,
             self.phase == BatchPhase::Eval,
             self.common_seeds,
-            set as u64,
-            episode,
+            self.episodes_per_set,
+            j,
         );
         (set, seed)
     }

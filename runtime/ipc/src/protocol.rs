@@ -34,7 +34,7 @@
 
 use iceoryx2::prelude::ZeroCopySend;
 
-use crate::seeds::{batch_episode_seed, eval_episode_seed};
+use crate::seeds::{batch_episode_seed, batch_job, eval_episode_seed};
 
 /// Version of the protocol; bump on any change of meaning or layout.
 pub const PROTOCOL_VERSION: u32 = 3;
@@ -185,8 +185,14 @@ impl ParamsHeader {
                 payload_set: self.payload_set(j),
             };
         }
-        let eps = self.episodes_per_set.max(1) as usize;
-        let (set, episode) = ((j - lead) / eps, (j - lead) % eps);
+        let (set, episode, seed) = batch_job(
+            self.run_seed,
+            self.generation,
+            self.phase == Phase::Eval as u32,
+            self.common_seeds != 0,
+            self.episodes_per_set as usize,
+            j - lead,
+        );
         Job {
             tag: EpisodeTag {
                 generation: self.generation,
@@ -195,7 +201,7 @@ impl ParamsHeader {
                 episode: episode as u32,
                 reserved: 0,
             },
-            seed: self.episode_seed(set, episode),
+            seed,
             payload_set: self.payload_set(j),
         }
     }

@@ -29,6 +29,32 @@ pub fn eval_episode_seed(run_seed: u64, generation: u64, episode: u64) -> u64 {
     mix_seed(&[run_seed, generation, 2, episode])
 }
 
+/// Job `j` of a batch of generation `generation` with `episodes_per_set`
+/// episodes per parameter set: its set (`j / episodes_per_set`), its
+/// episode within the set (`j % episodes_per_set`) and its seed
+/// ([`batch_episode_seed`]). The one job mapping of the in-process loop and
+/// of the policy process.
+pub fn batch_job(
+    run_seed: u64,
+    generation: u64,
+    eval: bool,
+    common_seeds: bool,
+    episodes_per_set: usize,
+    j: usize,
+) -> (usize, usize, u64) {
+    let eps = episodes_per_set.max(1);
+    let (set, episode) = (j / eps, j % eps);
+    let seed = batch_episode_seed(
+        run_seed,
+        generation,
+        eval,
+        common_seeds,
+        set as u64,
+        episode as u64,
+    );
+    (set, episode, seed)
+}
+
 /// Seed of episode `episode` of parameter set `set` in a batch of generation
 /// `generation`: [`eval_episode_seed`] for an evaluation, else
 /// [`train_episode_seed`] (every set shares the seeds with `common_seeds`).
@@ -46,5 +72,22 @@ pub fn batch_episode_seed(
     } else {
         let who = if common_seeds { 0 } else { set };
         train_episode_seed(run_seed, generation, who, episode)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_job_is_its_set_its_episode_and_their_seed() {
+        let train = |common| batch_job(9, 3, false, common, 2, 5);
+        assert_eq!(train(false), (2, 1, train_episode_seed(9, 3, 2, 1)));
+        assert_eq!(train(true), (2, 1, train_episode_seed(9, 3, 0, 1)));
+        assert_eq!(
+            batch_job(9, 3, true, false, 4, 2),
+            (0, 2, eval_episode_seed(9, 3, 2))
+        );
+        assert_ne!(train(false).2, train(true).2);
     }
 }

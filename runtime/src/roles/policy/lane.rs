@@ -12,74 +12,58 @@ use fgrl_ipc::protocol::{
 };
 use fgrl_ipc::LIVENESS_TICK;
 use fgrl_ipc::{self as ipc, channels, IpcError, Ports, Receiver, RunNode, Sender, Waiter};
-use fgrl_policy::{LevelReturns, Policy, PolicyState, RewardConfig};
+use fgrl_policy::{Policy, RewardConfig};
 
 use super::scheduler::{act_header, params_in, Arrival, LaneSlots, LinkInfo, SlotNext};
 use super::PolicyCtx;
 use crate::roles::{lane_cpu, pin_to_cpu, RoleError};
+use crate::rollout::{EpisodeCursor, Next};
 
-/// The policy's side of one slot's episode.
-struct SlotRun {
-    state: PolicyState,
-    returns: LevelReturns,
-    r_int: Vec<f32>,
-}
-
-impl SlotRun {
-    fn new(policy: &Policy) -> Self {
-        SlotRun {
-            state: policy.new_state(),
-            returns: LevelReturns::new(policy.num_levels()),
-            r_int: vec![0.0; policy.num_levels()],
+/// What a slot's episode makes of its report: the cursor's sequence driven
+/// by the simulator's reset and step reports.
+#[allow(clippy::too_many_arguments)]
+fn advance(
+    cursor: &mut EpisodeCursor,
+    policy: &Policy,
+    reward: &RewardConfig,
+    rep: &SlotReport,
+    tag: EpisodeTag,
+    obs: &[f32],
+    act: &mut [f32],
+    params: &[&[f32]],
+) -> SlotNext {
+    match rep.kind {
+        slot_kind::RESET => {
+            cursor.begin(policy);
+            cursor.act(policy, params, obs, act);
+            SlotNext::Step
         }
-    }
-
-    /// The same sequence as [`crate::rollout::Slot::run_episode`]: reset →
-    /// act; then per step intrinsic → add_step → (done? finish : act).
-    #[allow(clippy::too_many_arguments)]
-    fn advance(
-        &mut self,
-        policy: &Policy,
-        reward: &RewardConfig,
-        rep: &SlotReport,
-        tag: EpisodeTag,
-        obs: &[f32],
-        act: &mut [f32],
-        params: &[&[f32]],
-    ) -> SlotNext {
-        match rep.kind {
-            slot_kind::RESET => {
-                self.returns.clear();
-                self.r_int.fill(0.0);
-                policy.reset(&mut self.state);
-                policy.act(params, obs, &mut self.state, act);
-                SlotNext::Step
-            }
-            slot_kind::STEP => {
-                if policy.is_feudal() && reward.intrinsic {
-                    policy.intrinsic(params, reward.kind, obs, &mut self.state, &mut self.r_int);
-                }
-                let terminated = rep.flags & flags::TERMINATED != 0;
-                self.returns
-                    .add_step(reward, rep.reward, &self.r_int, terminated);
-                if rep.flags & (flags::TERMINATED | flags::TRUNCATED) != 0 {
+        slot_kind::STEP => {
+            let terminated = rep.flags & flags::TERMINATED != 0;
+            let truncated = rep.flags & flags::TRUNCATED != 0;
+            match cursor.record(
+                policy, reward, params, obs, rep.reward, terminated, truncated,
+            ) {
+                Next::Done => {
+                    let ret = cursor.returns();
                     let mut r = EpisodeReturn {
                         tag,
-                        steps: self.returns.steps,
+                        steps: ret.steps,
                         flags: rep.flags & (flags::HAS_SUCCESS | flags::HAS_NMI),
                         success: rep.success,
                         nmi: rep.nmi,
                         ..EpisodeReturn::default()
                     };
-                    r.returns[..self.returns.returns.len()].copy_from_slice(&self.returns.returns);
+                    r.returns[..ret.returns.len()].copy_from_slice(&ret.returns);
                     SlotNext::Finished(r)
-                } else {
-                    policy.act(params, obs, &mut self.state, act);
+                }
+                Next::Act => {
+                    cursor.act(policy, params, obs, act);
                     SlotNext::Step
                 }
             }
-            _ => SlotNext::Idle,
         }
+        _ => SlotNext::Idle,
     }
 }
 
@@ -90,7 +74,7 @@ struct LaneLink {
     seat: u32,
     obs_rx: Receiver<f32, ObsHeader>,
     act_tx: Sender<f32, ActHeader>,
-    runs: Vec<SlotRun>,
+    runs: Vec<EpisodeCursor>,
     jobs: LaneSlots,
     step: u64,
     /// Its all-idle first batch arrived.
@@ -122,7 +106,7 @@ impl LaneLink {
                 &channels::session(info.seat, info.session, "act"),
                 n * act_len,
             )?,
-            runs: (0..n).map(|_| SlotRun::new(policy)).collect(),
+            runs: (0..n).map(|_| EpisodeCursor::new(policy)).collect(),
             jobs: LaneSlots::new(n, epoch),
             step: 0,
             ready: false,
@@ -348,7 +332,8 @@ fn serve_link(ctx: &PolicyCtx<'_>, link: &mut LaneLink) -> Result<bool, RoleErro
             let p = slot
                 .job
                 .map_or([&[][..]; MAX_LEVELS], |j| params_in(&header, &params, j));
-            *next = run.advance(
+            *next = advance(
+                run,
                 ctx.policy,
                 &ctx.config.reward,
                 &reports[k],
