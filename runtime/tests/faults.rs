@@ -194,7 +194,9 @@ fn assert_no_leftovers(run_id: &str) {
         }
     }
     assert!(left.is_empty(), "left behind: {left:?}");
-    assert_eq!(fgrl_ipc::count_nodes(run_id).unwrap(), (0, 0));
+    // (No node left either: a node is files in iceoryx2's folder. Listing
+    // the nodes here would itself create the prefix's global management
+    // file, the test's own leftover.)
 }
 
 /// Episodes the policy said it would run again after losing a simulator.

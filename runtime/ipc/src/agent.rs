@@ -80,7 +80,7 @@ impl AgentDecl {
                 "the request announces {} edges but carries {} node indices (expected {})",
                 req.num_edges,
                 edges.len(),
-                2 * req.num_edges
+                2 * u64::from(req.num_edges)
             ));
         }
         let morphology = get_name(&req.morphology);

@@ -128,6 +128,23 @@ pub fn serve(
     opts: &ClientOptions,
     prof: &mut Profiler,
 ) -> Result<(), ClientError> {
+    let r = serve_in(run_id, envs, agent, opts, prof);
+    // A simulator started by hand can outlive the run (it waits to join
+    // again after the policy went away): when it is the last process of the
+    // run, it removes the run's files, iceoryx2's global management file of
+    // the prefix included (files younger than 2 s are kept for a process of
+    // the run that is starting right now; nothing happens while one is alive).
+    crate::remove_run_files(run_id, std::time::Duration::from_secs(2)).ok();
+    r
+}
+
+fn serve_in(
+    run_id: &str,
+    envs: &mut [Box<dyn Env>],
+    agent: &AgentDecl,
+    opts: &ClientOptions,
+    prof: &mut Profiler,
+) -> Result<(), ClientError> {
     if envs.is_empty() || envs.len() > MAX_SLOTS {
         return Err(ClientError::Invalid(format!(
             "a simulator hosts 1 to {MAX_SLOTS} environment slots, not {}",

@@ -182,6 +182,35 @@ pub fn remove_run_files(run_id: &str, min_age: Duration) -> Result<usize, IpcErr
     Ok(removed)
 }
 
+/// iceoryx2 0.10 creates the global management file of a prefix
+/// (`/dev/shm/<prefix><hash>_node.0_10_0.global_mgmt`, 16 bytes) with mode
+/// 0666, while every other file of a run is 0600 or 0400: any local user
+/// could write it and disturb the run's node bookkeeping. A run's processes
+/// are one user's (the other files already keep anybody else out), so the
+/// owner tightens it to 0600; a file of another owner is left alone.
+fn tighten_global_mgmt(run_id: &str) {
+    use std::os::unix::fs::{MetadataExt, PermissionsExt};
+    let prefix = format!("fgrl_{run_id}_");
+    // SAFETY: geteuid(2) has no preconditions and cannot fail.
+    let me = unsafe { libc::geteuid() };
+    for e in std::fs::read_dir("/dev/shm")
+        .into_iter()
+        .flatten()
+        .flatten()
+    {
+        let name = e.file_name();
+        let name = name.to_string_lossy();
+        if !(name.starts_with(&prefix) && name.ends_with(".global_mgmt")) {
+            continue;
+        }
+        if let Ok(m) = e.metadata() {
+            if m.uid() == me && m.mode() & 0o077 != 0 {
+                let _ = std::fs::set_permissions(e.path(), std::fs::Permissions::from_mode(0o600));
+            }
+        }
+    }
+}
+
 /// Number of live nodes of a run (for tests and diagnostics).
 pub fn count_nodes(run_id: &str) -> Result<(usize, usize), IpcError> {
     let config = run_config(run_id)?;
@@ -255,6 +284,7 @@ impl RunNode {
             .signal_handling_mode(SignalHandlingMode::HandleTerminationRequests)
             .create::<Svc>()
             .map_err(|e| ice("creating the node", e))?;
+        tighten_global_mgmt(run_id);
         Ok(RunNode {
             node,
             run_id: run_id.to_string(),

@@ -509,6 +509,11 @@ pub fn raw_ping_pong(rounds: usize) -> anyhow::Result<Histogram<u64>> {
         let _ = peer.kill();
     }
     let _ = peer.wait();
+    // Nothing of the bench's run stays in shared memory, iceoryx2's global
+    // management file of the run's prefix included.
+    drop((pong_rx, ping_tx, node));
+    fgrl_ipc::cleanup_dead_nodes(&run_id).ok();
+    fgrl_ipc::remove_run_files(&run_id, Duration::ZERO).ok();
     result
 }
 
