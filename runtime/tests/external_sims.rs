@@ -401,7 +401,8 @@ fn reference_figures(tmp: &Path) -> Vec<String> {
         "processes.external.command=[{:?}]",
         example_sim().to_str().unwrap()
     ));
-    let mut run = launch(&run_id("ref"), &sets, &tmp.join("ref"));
+    // Its own id: the test of a leaving simulator runs a reference too, at the same time.
+    let mut run = launch(&run_id("ref-finite"), &sets, &tmp.join("ref"));
     ok(&mut run);
     figures(&tmp.join("ref"), 3)
 }
