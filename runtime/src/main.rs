@@ -147,7 +147,20 @@ enum Command {
         #[arg(long)]
         run_id: String,
     },
-    /// Run a benchmark suite (clustering, cmaes, mujoco, runtime, faults) and write JSON lines.
+    /// The simulator of `fgrl bench chaos` that sends bad values (started by the bench).
+    #[command(hide = true)]
+    BenchChaosSim {
+        /// Run id of the soaked run.
+        #[arg(long)]
+        run_id: String,
+        /// Its config.
+        #[arg(long)]
+        config: PathBuf,
+        /// Send no bad values (the undisturbed run).
+        #[arg(long)]
+        clean: bool,
+    },
+    /// Run a benchmark suite (clustering, cmaes, mujoco, runtime, faults, chaos) and write JSON lines (chaos: a soak of --seconds, default 60).
     Bench {
         /// Suite name.
         suite: String,
@@ -258,6 +271,14 @@ fn real_main() -> Result<()> {
             fgrl_runtime::bench::runtime::peer(&run_id)?;
             exit::OK
         }
+        Command::BenchChaosSim {
+            run_id,
+            config,
+            clean,
+        } => {
+            fgrl_runtime::bench::chaos::chaos_sim_process(&run_id, &config, clean)?;
+            exit::OK
+        }
         other => return run_command(other),
     };
     std::process::exit(code);
@@ -269,7 +290,8 @@ fn run_command(command: Command) -> Result<()> {
         | Command::Sim(_)
         | Command::Policy(_)
         | Command::Trainer(_)
-        | Command::BenchPeer { .. } => {
+        | Command::BenchPeer { .. }
+        | Command::BenchChaosSim { .. } => {
             unreachable!("handled in real_main")
         }
         Command::Sweep {
@@ -481,7 +503,7 @@ fn run_command(command: Command) -> Result<()> {
                 PathBuf::from(match suite.as_str() {
                     "mujoco" => "configs",
                     "runtime" => "configs/launch/walker-fgnn.toml",
-                    "faults" => "configs/launch/clustering-fgnn.toml",
+                    "faults" | "chaos" => "configs/launch/clustering-fgnn.toml",
                     _ => "configs/clustering/fgnn.toml",
                 })
             });

@@ -217,8 +217,10 @@ proptest! {
 
 #[test]
 fn a_name_without_zero_and_not_utf8_is_read() {
-    let mut req = JoinRequest::default();
-    req.name = [0xff; NAME_LEN];
+    let mut req = JoinRequest {
+        name: [0xff; NAME_LEN],
+        ..JoinRequest::default()
+    };
     put_name(&mut req.morphology, "walker_7_main");
     let d = AgentDecl::read(&req, &[]).unwrap();
     assert_eq!(d.morphology.as_deref(), Some("walker_7_main"));

@@ -6,8 +6,11 @@
 //! * [`clustering`]: graph clustering throughput and generations, CMA-ES;
 //! * [`mujoco`]: raw physics vs env vs training, per agent;
 //! * [`runtime`]: raw ping-pong vs runtime round trip, launch vs train;
-//! * [`faults`]: detection and recovery times of killed processes.
+//! * [`faults`]: detection and recovery times of killed processes;
+//! * [`chaos`]: a run soaked in random kills, stops and bad values, against
+//!   the same run undisturbed.
 
+pub mod chaos;
 pub mod clustering;
 pub mod faults;
 pub mod mujoco;
@@ -29,8 +32,14 @@ pub fn run_suite(name: &str, opts: &ClusteringBench) -> anyhow::Result<()> {
         "mujoco" => mujoco::mujoco_suite(opts, &mut log)?,
         "runtime" => runtime::runtime_suite(opts, &mut log)?,
         "faults" => faults::faults_suite(opts, &mut log)?,
+        "chaos" => {
+            let r = chaos::chaos_suite(opts, &mut log);
+            // The figures so far are written even when the soak failed.
+            log.write(opts.out)?;
+            r?
+        }
         other => anyhow::bail!(
-            "unknown bench suite `{other}` (known: clustering, cmaes, mujoco, runtime, faults)"
+            "unknown bench suite `{other}` (known: clustering, cmaes, mujoco, runtime, faults, chaos)"
         ),
     }
     log.write(opts.out)?;
