@@ -398,6 +398,15 @@ pub fn launch(plan: &LaunchPlan, stop: Arc<AtomicBool>) -> Result<bool, LaunchEr
     }
     // Files of half-created services of killed processes (not owned by any node).
     remove_run_files(&plan.run_id, Duration::from_secs(2))?;
+    if removed > 0 {
+        // A process killed while it created a service leaves files too young
+        // for the pass above (they may have been a starting process's); once
+        // they are old enough, and still no process of the run is alive,
+        // they go too, before the run's processes trip over them
+        // (iceoryx2: "HangsInCreation").
+        std::thread::sleep(Duration::from_secs(2));
+        remove_run_files(&plan.run_id, Duration::from_secs(2))?;
+    }
     let r = supervise(plan, stop);
     // Nothing of the run stays in shared memory.
     cleanup_dead_nodes(&plan.run_id).ok();
