@@ -27,7 +27,7 @@ pub struct LaunchArgs {
     /// Master seed (same as `--set run.seed=N`).
     #[arg(long)]
     pub seed: Option<u64>,
-    /// Run folder (default: runs/NAME-sSEED-TIME).
+    /// Run folder (default: runs/NAME-sSEED-YYYYMMDD-HHMMSS, UTC).
     #[arg(long)]
     pub out: Option<PathBuf>,
     /// Continue the run in this folder instead of starting one.
@@ -228,12 +228,9 @@ pub fn launch_cmd(a: LaunchArgs) -> Result<i32> {
     }
     let (mut plan, cfg) = LaunchPlan::new(&config_path, &set, run_dir, resume, a.run_id)?;
     if !resume {
-        plan.run_dir = a.out.unwrap_or_else(|| {
-            let secs = std::time::SystemTime::now()
-                .duration_since(std::time::UNIX_EPOCH)
-                .map_or(0, |d| d.as_secs());
-            PathBuf::from("runs").join(format!("{}-s{}-{}", cfg.run.name, cfg.run.seed, secs))
-        });
+        plan.run_dir = a
+            .out
+            .unwrap_or_else(|| crate::run_folder::default_dir(&cfg));
     }
     plan.generations = a.generations;
     plan.quiet = a.quiet;

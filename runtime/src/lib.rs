@@ -37,6 +37,7 @@ pub mod render;
 pub mod report;
 pub mod roles;
 pub mod rollout;
+pub mod run_folder;
 pub mod sensitivity;
 pub mod signal;
 pub mod sweep;

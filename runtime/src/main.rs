@@ -39,7 +39,7 @@ enum Command {
         /// Master seed (same as `--set run.seed=N`).
         #[arg(long)]
         seed: Option<u64>,
-        /// Run folder (default: runs/NAME-sSEED-TIME).
+        /// Run folder (default: runs/NAME-sSEED-YYYYMMDD-HHMMSS, UTC).
         #[arg(long)]
         out: Option<PathBuf>,
         /// No progress bar; print one line per generation.
@@ -616,10 +616,7 @@ fn sweep_cmd(
 }
 
 fn default_run_dir(cfg: &RunConfig) -> PathBuf {
-    let secs = std::time::SystemTime::now()
-        .duration_since(std::time::UNIX_EPOCH)
-        .map_or(0, |d| d.as_secs());
-    Path::new("runs").join(format!("{}-s{}-{}", cfg.run.name, cfg.run.seed, secs))
+    fgrl_runtime::run_folder::default_dir(cfg)
 }
 
 fn describe(r: &GenerationRecord) -> String {
