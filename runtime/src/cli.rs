@@ -257,7 +257,13 @@ pub fn launch_cmd(a: LaunchArgs) -> Result<i32> {
     ctrlc::set_handler(move || s.store(true, Ordering::SeqCst))
         .context("installing the Ctrl-C handler")?;
     let dir = plan.run_dir.display().to_string();
-    if launch(&plan, stop)? {
+    let launched = launch(&plan, stop);
+    if let Err(e) = &launched {
+        if !resume {
+            crate::train::mark_failed_start(&plan.run_dir, &format!("{e:#}")).ok();
+        }
+    }
+    if launched? {
         eprintln!("fgrl launch: done; run folder {dir}");
         Ok(exit::OK)
     } else {

@@ -157,6 +157,33 @@ pub struct RunStatus {
     /// The run's environment-step budget, if it has one.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub max_env_steps: Option<u64>,
+    /// With `failed`: why the run stopped before its first checkpoint.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub error: Option<String>,
+}
+
+/// Marks a launched run folder that failed before the trainer wrote its
+/// first checkpoint (a set-up error, a process that could not start):
+/// `run.json` with status `failed` and the error, so the folder says why.
+/// A folder with a checkpoint keeps its own `run.json` (it can be resumed).
+pub fn mark_failed_start(run_dir: &Path, error: &str) -> Result<(), TrainError> {
+    if !run_dir.is_dir() || run_dir.join(files::CHECKPOINT).exists() {
+        return Ok(());
+    }
+    let s = RunStatus {
+        fgrl_version: env!("CARGO_PKG_VERSION").into(),
+        status: "failed".into(),
+        generations_done: 0,
+        generations_target: None,
+        env_steps_done: 0,
+        max_env_steps: None,
+        error: Some(error.to_string()),
+    };
+    write_atomic(
+        &run_dir.join(files::STATUS),
+        &serde_json::to_vec_pretty(&s).expect("status serialises"),
+    )?;
+    Ok(())
 }
 
 /// Summary of an evaluation of one parameter set.
@@ -789,6 +816,7 @@ impl Experiment {
             generations_target: self.config.run.generations,
             env_steps_done: self.progress.env_steps,
             max_env_steps: self.config.run.max_env_steps,
+            error: None,
         };
         write_atomic(
             &self.run_dir.join(files::STATUS),

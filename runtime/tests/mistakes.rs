@@ -202,3 +202,31 @@ fn missing_and_malformed_model_graph_and_hierarchy_files() {
         assert!(!out.exists(), "fgrl {args:?} left the run folder {o}");
     }
 }
+
+/// A launched run whose trainer fails at set-up (a missing model file)
+/// leaves a run folder that says why: `run.json` with status `failed`.
+#[test]
+fn a_launch_that_fails_at_set_up_says_why_in_its_run_folder() {
+    let tmp = tempfile::tempdir().unwrap();
+    let out = tmp.path().join("run");
+    let cfg = config("launch/walker-fgnn.toml");
+    let err = fails(&[
+        "launch",
+        cfg.to_str().unwrap(),
+        "--quiet",
+        "--set",
+        "env.model_file=/nonexistent.xml",
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    assert!(
+        err.contains("MuJoCo model file /nonexistent.xml does not exist"),
+        "{err}"
+    );
+    let status = std::fs::read_to_string(out.join("run.json")).unwrap();
+    assert!(status.contains("\"status\": \"failed\""), "{status}");
+    // The error of the process that failed first (trainer, policy or a
+    // simulator: each builds the environment) is above, in stderr.
+    assert!(status.contains("failed (its error is above)"), "{status}");
+    assert!(!out.join("checkpoint.msgpack").exists());
+}
