@@ -327,6 +327,9 @@ pub fn limb_colours(geoms: &[Geom], parents: &[usize]) -> Vec<(u8, u8, u8)> {
         .collect()
 }
 
+/// A geom's colour.
+type Rgb = (u8, u8, u8);
+
 /// Screen mapping: pixels per metre, frame size, where the ground is.
 #[derive(Clone, Copy, Debug)]
 struct View {
@@ -337,7 +340,7 @@ struct View {
 }
 
 impl View {
-    fn to_screen(&self, cam_x: f64, (x, z): (f64, f64)) -> (f64, f64) {
+    fn project(self, cam_x: f64, (x, z): (f64, f64)) -> (f64, f64) {
         (
             self.width / 2.0 + (x - cam_x) * self.scale,
             self.ground - z * self.scale,
@@ -369,7 +372,7 @@ fn svg_frame(
     let right = cam + v.width / 2.0 / v.scale;
     let mut m = (left - x0).floor() as i64;
     while (m as f64) + x0 <= right {
-        let (sx, sy) = v.to_screen(cam, (x0 + m as f64, 0.0));
+        let (sx, sy) = v.project(cam, (x0 + m as f64, 0.0));
         let _ = write!(
             out,
             "<line x1=\"{sx:.1}\" y1=\"{sy:.1}\" x2=\"{sx:.1}\" y2=\"{:.1}\" stroke=\"#999\"/><text x=\"{sx:.1}\" y=\"{:.1}\" font-size=\"11\" text-anchor=\"middle\" fill=\"#666\">{m} m</text>",
@@ -383,8 +386,8 @@ fn svg_frame(
         let fill = format!("rgb({r},{gr},{b})");
         match s {
             Shape2::Stroke { a, b: e, radius } => {
-                let (ax, ay) = v.to_screen(cam, *a);
-                let (bx, by) = v.to_screen(cam, *e);
+                let (ax, ay) = v.project(cam, *a);
+                let (bx, by) = v.project(cam, *e);
                 let _ = write!(
                     out,
                     "<line x1=\"{ax:.1}\" y1=\"{ay:.1}\" x2=\"{bx:.1}\" y2=\"{by:.1}\" stroke=\"{fill}\" stroke-width=\"{:.1}\" stroke-linecap=\"round\" opacity=\"0.9\"/>",
@@ -392,14 +395,14 @@ fn svg_frame(
                 );
             }
             Shape2::Disc { c, radius } => {
-                let (cx, cy) = v.to_screen(cam, *c);
+                let (cx, cy) = v.project(cam, *c);
                 let _ = write!(out, "<circle cx=\"{cx:.1}\" cy=\"{cy:.1}\" r=\"{:.1}\" fill=\"{fill}\" opacity=\"0.9\"/>", (radius * v.scale).max(1.0));
             }
             Shape2::Polygon(pts) => {
                 let p: Vec<String> = pts
                     .iter()
                     .map(|&q| {
-                        let (x, y) = v.to_screen(cam, q);
+                        let (x, y) = v.project(cam, q);
                         format!("{x:.1},{y:.1}")
                     })
                     .collect();
@@ -411,9 +414,9 @@ fn svg_frame(
             }
         }
     }
-    let _ = write!(
+    let _ = writeln!(
         out,
-        "<text x=\"12\" y=\"24\" font-size=\"15\" fill=\"#222\">step {t}/{steps} · x = {:.2} m · walked {:.2} m</text></g>\n",
+        "<text x=\"12\" y=\"24\" font-size=\"15\" fill=\"#222\">step {t}/{steps} · x = {:.2} m · walked {:.2} m</text></g>",
         f.x,
         f.x - x0
     );
@@ -437,7 +440,7 @@ pub struct RenderOutput {
 pub fn frames(
     traj: &Trajectory,
     model: Option<&Path>,
-) -> Result<(Vec<(u8, u8, u8)>, Vec<Frame>), RenderError> {
+) -> Result<(Vec<Rgb>, Vec<Frame>), RenderError> {
     let file = match model {
         Some(m) => m.to_path_buf(),
         None => traj.model_file().ok_or_else(|| RenderError::Trajectory {
@@ -604,7 +607,7 @@ fn filmstrip(
         ))
         .map_err(e)?;
         let px = |q: (f64, f64)| {
-            let (x, y) = v.to_screen(cam, q);
+            let (x, y) = v.project(cam, q);
             (x.round() as i32, y.round() as i32)
         };
         for (g, s) in &f.shapes {

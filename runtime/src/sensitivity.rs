@@ -33,8 +33,8 @@ use fgrl_sim::ActionSpace;
 
 use crate::config::RunConfig;
 use crate::rollout::EnvPrototype;
-use fgrl_ipc::seeds::mix_seed;
 use crate::train::{build_parts, initial_means, TrainError};
+use fgrl_ipc::seeds::mix_seed;
 
 /// What is measured, and on how much data.
 #[derive(Clone, Debug)]

@@ -331,7 +331,8 @@ pub fn band_by_steps(
         .filter_map(|(s, _, _)| s.first().copied())
         .fold(f64::INFINITY, f64::min);
     let mut band = Band::default();
-    if !(end > 0.0) || points == 0 {
+    // `end` is NaN-free here (a fold from 0.0 with f64::max), so `<=` is exact.
+    if end <= 0.0 || points == 0 {
         return band;
     }
     for p in 0..points {

@@ -838,6 +838,9 @@ impl Scheduler {
     /// `nexts` says what each slot's episode did. Records finished episodes,
     /// hands out the next jobs (in slot order) and writes each slot's
     /// command into `cmds`; `slots` (the lane's) follow.
+    // The lane's buffers are passed in, not owned, so that the hot path
+    // allocates nothing; bundling them in a struct would only rename them.
+    #[allow(clippy::too_many_arguments)]
     pub fn batch_done(
         &mut self,
         nonce: u64,
