@@ -10,6 +10,8 @@
 //! fgrl-external-sim` into the folder that holds `fgrl` (a no-op when it is
 //! up to date).
 
+mod support;
+
 use std::io::{BufRead, BufReader};
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, ExitStatus, Output, Stdio};
@@ -374,26 +376,6 @@ fn without_a_run_id_the_example_says_how_to_give_one() {
     );
 }
 
-/// No file of run `id` is left in shared memory or in iceoryx2's folder
-/// once all its processes ended (iceoryx2's global management file of the
-/// prefix included; the launcher and a simulator that outlives the run
-/// remove them).
-fn assert_no_files(id: &str) {
-    let prefix = format!("fgrl_{id}_");
-    let mut left = Vec::new();
-    let mut dirs = vec![PathBuf::from("/dev/shm"), PathBuf::from("/tmp/iceoryx2")];
-    while let Some(d) = dirs.pop() {
-        for e in std::fs::read_dir(&d).into_iter().flatten().flatten() {
-            if e.file_type().is_ok_and(|t| t.is_dir()) {
-                dirs.push(e.path());
-            } else if e.file_name().to_string_lossy().starts_with(&prefix) {
-                left.push(e.path());
-            }
-        }
-    }
-    assert!(left.is_empty(), "run {id} left behind: {left:?}");
-}
-
 /// The figures of a run served by one good simulator launched by fgrl.
 fn reference_figures(tmp: &Path) -> Vec<String> {
     let mut sets = small();
@@ -462,7 +444,7 @@ fn non_finite_values_drop_the_session_and_change_no_figure() {
             reference,
             "{field} = {value}: the figures differ from the undisturbed run"
         );
-        assert_no_files(&id);
+        support::assert_no_leftovers(&id);
     }
 }
 
@@ -485,5 +467,5 @@ fn a_simulator_started_before_the_run_joins_and_trains() {
     assert!(err.contains("joined as seat 0"), "{err}");
     ok(&mut s);
     metrics(&tmp.path().join("run"), 3);
-    assert_no_files(&id);
+    support::assert_no_leftovers(&id);
 }

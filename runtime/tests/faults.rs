@@ -7,6 +7,8 @@
 //! repeated). A simulator that dies at every start makes the run stop after
 //! the restart limit, with its checkpoint intact.
 
+mod support;
+
 use std::fs::File;
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
@@ -174,29 +176,9 @@ impl Launched {
         };
         let err = self.stderr();
         assert_eq!(status.success(), expect_success, "{status}:\n{err}");
-        assert_no_leftovers(&self.run_id);
+        support::assert_no_leftovers(&self.run_id);
         (err, self.dir)
     }
-}
-
-/// No file of the run is left in shared memory or in iceoryx2's folder.
-fn assert_no_leftovers(run_id: &str) {
-    let prefix = format!("fgrl_{run_id}_");
-    let mut left = Vec::new();
-    let mut dirs = vec![PathBuf::from("/dev/shm"), PathBuf::from("/tmp/iceoryx2")];
-    while let Some(d) = dirs.pop() {
-        for e in std::fs::read_dir(&d).into_iter().flatten().flatten() {
-            if e.file_type().is_ok_and(|t| t.is_dir()) {
-                dirs.push(e.path());
-            } else if e.file_name().to_string_lossy().starts_with(&prefix) {
-                left.push(e.path());
-            }
-        }
-    }
-    assert!(left.is_empty(), "left behind: {left:?}");
-    // (No node left either: a node is files in iceoryx2's folder. Listing
-    // the nodes here would itself create the prefix's global management
-    // file, the test's own leftover.)
 }
 
 /// Episodes the policy said it would run again after losing a simulator.
