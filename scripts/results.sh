@@ -19,6 +19,7 @@ declare -A dest=(
     [walker-comparison]=results/mujoco/walker-comparison
     [probe-walker-reward]=results/mujoco/probe-walker-reward
     [probe-walker-small-sigma]=results/mujoco/probe-walker-small-sigma
+    [probe-walker-optimizer]=results/mujoco/probe-walker-optimizer
 )
 names=("$@")
 [ ${#names[@]} -gt 0 ] || names=("${!dest[@]}")
