@@ -91,6 +91,10 @@ enum Command {
         /// No progress bar; one line per cell event.
         #[arg(long)]
         quiet: bool,
+        /// Run only the cells whose names match (comma-separated; `*` is a
+        /// wildcard, e.g. `walker-*,*-s2`); the others keep their state.
+        #[arg(long, value_delimiter = ',', value_name = "PATTERNS")]
+        only: Vec<String>,
     },
     /// Write DIR/report/: learning curves (SVG, PNG), the paper-style table
     /// (markdown, CSV) and index.html, for a run folder or a sweep folder.
@@ -300,7 +304,8 @@ fn run_command(command: Command) -> Result<()> {
             parallel,
             dry_run,
             quiet,
-        } => sweep_cmd(&sweep, out, parallel, dry_run, quiet),
+            only,
+        } => sweep_cmd(&sweep, out, parallel, dry_run, quiet, &only),
         Command::Report { dir, out } => {
             let out = match out {
                 Some(o) => fgrl_runtime::report::report_to(&dir, &o)?,
@@ -536,6 +541,7 @@ fn sweep_cmd(
     parallel: Option<usize>,
     dry_run: bool,
     quiet: bool,
+    only: &[String],
 ) -> Result<()> {
     use fgrl_runtime::sweep::{self, SweepPlan, SweepSpec};
     let spec = SweepSpec::load(path)?;
@@ -544,8 +550,28 @@ fn sweep_cmd(
         .unwrap_or_else(|| Path::new("runs/sweeps").join(&spec.name));
     let plan = SweepPlan::prepare(spec, &dir)?;
     let parallel = parallel.unwrap_or_else(|| plan.default_parallel());
+    let selected = plan
+        .index
+        .cells
+        .iter()
+        .filter(|c| sweep::cell_selected(&c.name, only))
+        .count();
+    if selected == 0 {
+        let names: Vec<&str> = plan.index.cells.iter().map(|c| c.name.as_str()).collect();
+        anyhow::bail!(
+            "--only {}: no cell of {} matches (its cells: {})",
+            only.join(","),
+            path.display(),
+            names.join(", ")
+        );
+    }
     if dry_run {
-        for c in &plan.index.cells {
+        for c in plan
+            .index
+            .cells
+            .iter()
+            .filter(|c| sweep::cell_selected(&c.name, only))
+        {
             println!(
                 "{:<40} {:<12} {:>6} generations {:>12} steps",
                 c.name,
@@ -563,7 +589,7 @@ fn sweep_cmd(
         return Ok(());
     }
     eprintln!(
-        "fgrl sweep: {} cells in {}, {parallel} at once with {} thread(s) each",
+        "fgrl sweep: {selected} of {} cells in {}, {parallel} at once with {} thread(s) each",
         plan.index.cells.len(),
         dir.display(),
         plan.spec.threads
@@ -603,7 +629,7 @@ fn sweep_cmd(
             }
         }
     };
-    let outcome = sweep::run(&plan, parallel, &stop, &observe)?;
+    let outcome = sweep::run(&plan, parallel, only, &stop, &observe)?;
     bar.finish();
     let d = dir.display();
     if outcome.complete {

@@ -393,6 +393,8 @@ struct Tracker {
     /// Estimated generations of each cell (from its limits and its pace).
     limits: Vec<CellLimits>,
     parallel: usize,
+    /// Cells this run may start (`--only`); the progress counts only these.
+    selected: Vec<bool>,
     last_write: Instant,
 }
 
@@ -438,7 +440,13 @@ impl Tracker {
 
     fn snapshot(&self, event: Option<String>) -> SweepProgress {
         let cells = &self.index.cells;
-        let count = |s: CellStatus| cells.iter().filter(|c| c.status == s).count();
+        let count = |s: CellStatus| {
+            cells
+                .iter()
+                .zip(&self.selected)
+                .filter(|(c, &sel)| sel && c.status == s)
+                .count()
+        };
         // Cells not yet timed borrow the mean pace of their group, else of all.
         let measured: Vec<(usize, f64)> = (0..cells.len())
             .filter_map(|i| self.seconds_per_generation(i).map(|s| (i, s)))
@@ -464,6 +472,9 @@ impl Tracker {
         };
         let (mut left_s, mut left_g, mut done_g) = (0.0, 0.0, 0.0);
         for (i, c) in cells.iter().enumerate() {
+            if !self.selected[i] {
+                continue;
+            }
             let spg = mean_of(&|j| cells[j].group == c.group)
                 .or(all_spg)
                 .unwrap_or(0.0);
@@ -503,18 +514,46 @@ impl Tracker {
 /// How a sweep run ended.
 #[derive(Clone, Debug, PartialEq, Eq)]
 pub struct SweepOutcome {
-    /// Every cell finished.
+    /// Every selected cell finished.
     pub complete: bool,
     /// Cells finished in this run (not before).
     pub finished_now: usize,
 }
 
-/// Runs the plan's unfinished cells, `parallel` at once, until all are
-/// done or `stop` is raised (the running cells then finish their
-/// generation and checkpoint). `observe` sees every change.
+/// Whether a cell name matches one of `patterns` (`*` matches any run of
+/// characters; a pattern without `*` must equal the name). No patterns
+/// select every cell.
+pub fn cell_selected(name: &str, patterns: &[String]) -> bool {
+    patterns.is_empty() || patterns.iter().any(|p| wildcard_match(p, name))
+}
+
+fn wildcard_match(pattern: &str, text: &str) -> bool {
+    let parts: Vec<&str> = pattern.split('*').collect();
+    if parts.len() == 1 {
+        return pattern == text;
+    }
+    let (first, last) = (parts[0], parts[parts.len() - 1]);
+    if !text.starts_with(first) || !text.ends_with(last) || text.len() < first.len() + last.len() {
+        return false;
+    }
+    let mut rest = &text[first.len()..text.len() - last.len()];
+    for part in &parts[1..parts.len() - 1] {
+        match rest.find(part) {
+            Some(at) => rest = &rest[at + part.len()..],
+            None => return false,
+        }
+    }
+    true
+}
+
+/// Runs the plan's unfinished cells whose names `only` selects (see
+/// [`cell_selected`]), `parallel` at once, until all are done or `stop` is
+/// raised (the running cells then finish their generation and checkpoint).
+/// Cells left out keep their state. `observe` sees every change.
 pub fn run(
     plan: &SweepPlan,
     parallel: usize,
+    only: &[String],
     stop: &AtomicBool,
     observe: &(dyn Fn(&SweepProgress) + Sync),
 ) -> Result<SweepOutcome, SweepError> {
@@ -531,6 +570,12 @@ pub fn run(
         dir: plan.dir.clone(),
         limits,
         parallel,
+        selected: plan
+            .index
+            .cells
+            .iter()
+            .map(|c| cell_selected(&c.name, only))
+            .collect(),
         last_write: Instant::now(),
     });
     // Seconds already spent by the cells (for their pace).
@@ -542,6 +587,7 @@ pub fn run(
     }
     let mut order: Vec<usize> = (0..plan.index.cells.len())
         .filter(|&i| plan.index.cells[i].status != CellStatus::Finished)
+        .filter(|&i| cell_selected(&plan.index.cells[i].name, only))
         .collect();
     if plan.spec.order == spec::RunOrder::SeedMajor {
         let rank = |i: usize| {
@@ -624,6 +670,7 @@ pub fn run(
             .index
             .cells
             .iter()
+            .filter(|c| cell_selected(&c.name, only))
             .all(|c| c.status == CellStatus::Finished),
         finished_now: finished_now.into_inner(),
     })
@@ -666,6 +713,22 @@ fn run_cell(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn only_patterns_select_cells_by_name() {
+        let p = |v: &[&str]| v.iter().map(|s| s.to_string()).collect::<Vec<_>>();
+        assert!(cell_selected("walker-s1", &[]));
+        assert!(cell_selected("walker-s1", &p(&["walker-s1"])));
+        assert!(!cell_selected("walker-s10", &p(&["walker-s1"])));
+        assert!(cell_selected("walker-s2", &p(&["walker-*"])));
+        assert!(cell_selected("fgnn-beta4-s2", &p(&["hopper-*", "*-s2"])));
+        assert!(!cell_selected("fgnn-beta4-s3", &p(&["*-s2"])));
+        assert!(cell_selected("fgnn-beta4-s3", &p(&["fgnn-*-s3"])));
+        assert!(!cell_selected("fds-beta4-s3", &p(&["fgnn-*-s3"])));
+        assert!(!cell_selected("ab", &p(&["ab*b"])));
+        assert!(cell_selected("abb", &p(&["ab*b"])));
+        assert!(cell_selected("anything", &p(&["*"])));
+    }
 
     #[test]
     fn config_differences_name_every_changed_key_but_the_schedule() {
