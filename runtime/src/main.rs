@@ -306,107 +306,15 @@ fn run_command(command: Command) -> Result<()> {
             quiet,
             only,
         } => sweep_cmd(&sweep, out, parallel, dry_run, quiet, &only),
-        Command::Report { dir, out } => {
-            let out = match out {
-                Some(o) => fgrl_runtime::report::report_to(&dir, &o)?,
-                None => fgrl_runtime::report::report(&dir)?,
-            };
-            print!("{}", out.table_markdown);
-            println!(
-                "report: {} ({} files; open {})",
-                out.dir.display(),
-                out.files.len(),
-                out.dir.join("index.html").display()
-            );
-            Ok(())
-        }
+        Command::Report { dir, out } => report_cmd(&dir, out.as_deref()),
         #[cfg(feature = "mujoco")]
         Command::Render {
             trajectory,
             out,
             model,
             frames,
-        } => {
-            let r = fgrl_runtime::render::render(
-                &trajectory,
-                out.as_deref(),
-                model.as_deref(),
-                frames,
-            )?;
-            println!(
-                "rendered {} frames (the torso moved {:.2} m): {} and {}",
-                r.frames,
-                r.distance,
-                r.html.display(),
-                r.filmstrip.display()
-            );
-            Ok(())
-        }
-        Command::Analyse {
-            what:
-                Analysis::Goals {
-                    trajectory,
-                    pairs,
-                    out,
-                    perplexity,
-                    smooth,
-                },
-        } => {
-            let a = fgrl_runtime::analyse::analyse_goals(
-                &trajectory,
-                &pairs,
-                out.as_deref(),
-                perplexity,
-                smooth,
-            )?;
-            for p in &a.pairs {
-                println!("pair {p}");
-            }
-            println!(
-                "figure {} (and .png), data {}",
-                a.figure.display(),
-                a.csv.display()
-            );
-            Ok(())
-        }
-        Command::Analyse {
-            what:
-                Analysis::Sigma {
-                    config,
-                    set,
-                    sigmas,
-                    means,
-                    perturbations,
-                    steps,
-                    target,
-                    csv,
-                },
-        } => {
-            let cfg = RunConfig::load(&config, &set)?;
-            let opts = fgrl_runtime::sensitivity::SensitivityOptions {
-                sigmas,
-                means,
-                perturbations,
-                steps,
-                target,
-            };
-            let r = fgrl_runtime::sensitivity::measure(&cfg, &opts)?;
-            println!(
-                "{}: change of each level's outputs at a fresh run's means ({} means x {} candidates, {} reference steps; the config's sigma0 = {})",
-                config.display(),
-                means,
-                perturbations,
-                r.reference_steps,
-                r.config_sigma0
-            );
-            print!("{}", r.markdown());
-            if let Some(path) = csv {
-                std::fs::write(&path, r.csv())
-                    .with_context(|| format!("cannot write {}", path.display()))?;
-                println!("csv {}", path.display());
-            }
-            Ok(())
-        }
+        } => render_cmd(&trajectory, out.as_deref(), model.as_deref(), frames),
+        Command::Analyse { what } => analyse_cmd(what),
         Command::Profile { run_dir, trace } => {
             let (table, path) = fgrl_runtime::profile::profile_cmd(&run_dir, trace.as_deref())?;
             print!("{table}");
@@ -415,37 +323,11 @@ fn run_command(command: Command) -> Result<()> {
         }
         Command::Train {
             config,
-            mut set,
+            set,
             seed,
             out,
             quiet,
-        } => {
-            if let Some(s) = seed {
-                set.push(format!("run.seed={s}"));
-            }
-            let cfg = RunConfig::load(&config, &set)?;
-            if let fgrl_runtime::config::EnvConfig::External(e) = &cfg.env {
-                anyhow::bail!(
-                    "{}: env.kind = \"external\" ({:?}): its simulators run in other processes; train it with `fgrl launch {}`",
-                    config.display(),
-                    e.name,
-                    config.display()
-                );
-            }
-            for note in cfg.notes() {
-                eprintln!("fgrl: note: {note}");
-            }
-            let dir = out.unwrap_or_else(|| default_run_dir(&cfg));
-            let stop = install_ctrl_c()?;
-            let mut exp = Experiment::create(cfg, &dir)?;
-            eprintln!(
-                "fgrl: run folder {} ({} levels, parameters per level {:?})",
-                dir.display(),
-                exp.policy().num_levels(),
-                exp.policy().param_counts()
-            );
-            drive(&mut exp, &stop, quiet)
-        }
+        } => train_cmd(&config, set, seed, out, quiet),
         Command::Resume {
             run_dir,
             generations,
@@ -467,34 +349,7 @@ fn run_command(command: Command) -> Result<()> {
             episodes,
             seed,
             trajectory,
-        } => {
-            let (best, s) = eval_run(&run_dir, episodes, seed)?;
-            println!("run: {}", run_dir.display());
-            println!("best parameters: generation {}", best.generation);
-            println!("episodes: {}", s.episodes);
-            let r: Vec<String> = s.returns.iter().map(|v| format!("{v:.4}")).collect();
-            println!(
-                "return per level: [{}] (top level: {:.4})",
-                r.join(", "),
-                s.returns.last().unwrap_or(&f64::NAN)
-            );
-            if s.success.is_finite() {
-                println!("success rate: {:.1}%", 100.0 * s.success);
-            }
-            if s.nmi_median.is_finite() {
-                println!("NMI: median {:.4}, mean {:.4}", s.nmi_median, s.nmi_mean);
-            }
-            if let Some(path) = trajectory {
-                let t = write_trajectory(&run_dir, seed, &path)?;
-                println!(
-                    "trajectory: {} steps written to {} (top-level return {:.4})",
-                    t.steps,
-                    t.path.display(),
-                    t.returns.last().unwrap_or(&f64::NAN)
-                );
-            }
-            Ok(())
-        }
+        } => eval_cmd(&run_dir, episodes, seed, trajectory.as_deref()),
         Command::Bench {
             suite,
             config,
@@ -524,6 +379,166 @@ fn run_command(command: Command) -> Result<()> {
             )
         }
     }
+}
+
+fn report_cmd(dir: &Path, out: Option<&Path>) -> Result<()> {
+    let out = match out {
+        Some(o) => fgrl_runtime::report::report_to(dir, o)?,
+        None => fgrl_runtime::report::report(dir)?,
+    };
+    print!("{}", out.table_markdown);
+    println!(
+        "report: {} ({} files; open {})",
+        out.dir.display(),
+        out.files.len(),
+        out.dir.join("index.html").display()
+    );
+    Ok(())
+}
+
+#[cfg(feature = "mujoco")]
+fn render_cmd(
+    trajectory: &Path,
+    out: Option<&Path>,
+    model: Option<&Path>,
+    frames: usize,
+) -> Result<()> {
+    let r = fgrl_runtime::render::render(trajectory, out, model, frames)?;
+    println!(
+        "rendered {} frames (the torso moved {:.2} m): {} and {}",
+        r.frames,
+        r.distance,
+        r.html.display(),
+        r.filmstrip.display()
+    );
+    Ok(())
+}
+
+fn analyse_cmd(what: Analysis) -> Result<()> {
+    match what {
+        Analysis::Goals {
+            trajectory,
+            pairs,
+            out,
+            perplexity,
+            smooth,
+        } => {
+            let a = fgrl_runtime::analyse::analyse_goals(
+                &trajectory,
+                &pairs,
+                out.as_deref(),
+                perplexity,
+                smooth,
+            )?;
+            for p in &a.pairs {
+                println!("pair {p}");
+            }
+            println!(
+                "figure {} (and .png), data {}",
+                a.figure.display(),
+                a.csv.display()
+            );
+            Ok(())
+        }
+        Analysis::Sigma {
+            config,
+            set,
+            sigmas,
+            means,
+            perturbations,
+            steps,
+            target,
+            csv,
+        } => {
+            let cfg = RunConfig::load(&config, &set)?;
+            let opts = fgrl_runtime::sensitivity::SensitivityOptions {
+                sigmas,
+                means,
+                perturbations,
+                steps,
+                target,
+            };
+            let r = fgrl_runtime::sensitivity::measure(&cfg, &opts)?;
+            println!(
+                "{}: change of each level's outputs at a fresh run's means ({} means x {} candidates, {} reference steps; the config's sigma0 = {})",
+                config.display(),
+                means,
+                perturbations,
+                r.reference_steps,
+                r.config_sigma0
+            );
+            print!("{}", r.markdown());
+            if let Some(path) = csv {
+                std::fs::write(&path, r.csv())
+                    .with_context(|| format!("cannot write {}", path.display()))?;
+                println!("csv {}", path.display());
+            }
+            Ok(())
+        }
+    }
+}
+
+fn train_cmd(
+    config: &Path,
+    mut set: Vec<String>,
+    seed: Option<u64>,
+    out: Option<PathBuf>,
+    quiet: bool,
+) -> Result<()> {
+    if let Some(s) = seed {
+        set.push(format!("run.seed={s}"));
+    }
+    let cfg = RunConfig::load(config, &set)?;
+    if let fgrl_runtime::config::EnvConfig::External(e) = &cfg.env {
+        anyhow::bail!(
+            "{}: env.kind = \"external\" ({:?}): its simulators run in other processes; train it with `fgrl launch {}`",
+            config.display(),
+            e.name,
+            config.display()
+        );
+    }
+    for note in cfg.notes() {
+        eprintln!("fgrl: note: {note}");
+    }
+    let dir = out.unwrap_or_else(|| default_run_dir(&cfg));
+    let stop = install_ctrl_c()?;
+    let mut exp = Experiment::create(cfg, &dir)?;
+    eprintln!(
+        "fgrl: run folder {} ({} levels, parameters per level {:?})",
+        dir.display(),
+        exp.policy().num_levels(),
+        exp.policy().param_counts()
+    );
+    drive(&mut exp, &stop, quiet)
+}
+
+fn eval_cmd(run_dir: &Path, episodes: usize, seed: u64, trajectory: Option<&Path>) -> Result<()> {
+    let (best, s) = eval_run(run_dir, episodes, seed)?;
+    println!("run: {}", run_dir.display());
+    println!("best parameters: generation {}", best.generation);
+    println!("episodes: {}", s.episodes);
+    let r: Vec<String> = s.returns.iter().map(|v| format!("{v:.4}")).collect();
+    println!(
+        "return per level: [{}] (top level: {:.4})",
+        r.join(", "),
+        s.returns.last().unwrap_or(&f64::NAN)
+    );
+    if s.success.is_finite() {
+        println!("success rate: {:.1}%", 100.0 * s.success);
+    }
+    if s.nmi_median.is_finite() {
+        println!("NMI: median {:.4}, mean {:.4}", s.nmi_median, s.nmi_mean);
+    }
+    if let Some(path) = trajectory {
+        let t = write_trajectory(run_dir, seed, path)?;
+        println!(
+            "trajectory: {} steps written to {} (top-level return {:.4})",
+            t.steps,
+            t.path.display(),
+            t.returns.last().unwrap_or(&f64::NAN)
+        );
+    }
+    Ok(())
 }
 
 fn hms(seconds: f64) -> String {

@@ -421,29 +421,14 @@ fn measure_cpu(f: impl FnOnce() -> anyhow::Result<()>, dir: &Path) -> anyhow::Re
     })
 }
 
-/// One column of a run folder's `metrics.csv`, a value per generation.
+/// One column of a run folder's `metrics.csv`, a value per generation
+/// (read by [`crate::metrics::MetricsTable`], the one reader of the file).
 pub(crate) fn metrics_column(dir: &Path, name: &str) -> anyhow::Result<Vec<f64>> {
     let path = dir.join(crate::train::files::METRICS);
-    let text = std::fs::read_to_string(&path).with_context(|| path.display().to_string())?;
-    let mut lines = text.lines();
-    let header: Vec<&str> = lines
-        .next()
-        .with_context(|| format!("{}: empty", path.display()))?
-        .split(',')
-        .collect();
-    let col = header
-        .iter()
-        .position(|h| *h == name)
-        .with_context(|| format!("{}: no column {name}", path.display()))?;
-    lines
-        .map(|l| {
-            let v = l
-                .split(',')
-                .nth(col)
-                .with_context(|| format!("{}: short row", path.display()))?;
-            Ok(v.parse::<f64>()?)
-        })
-        .collect()
+    let table = crate::metrics::MetricsTable::read(&path)?;
+    table
+        .column(name)
+        .with_context(|| format!("{}: no column {name}", path.display()))
 }
 
 /// Env steps per second of a run folder's generations after the first.

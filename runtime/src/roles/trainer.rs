@@ -367,10 +367,8 @@ pub fn run_trainer(
         Ok(_) | Err(TrainError::Interrupted) => true,
         Err(e) => e.is_fatal(),
     };
-    if let Some(mut r) = exp.take_runner() {
-        if ends_run {
-            r.finish();
-        }
+    if ends_run {
+        exp.finish_runner();
     }
     match result {
         Ok(done) => Ok(done),
