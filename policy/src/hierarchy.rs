@@ -36,18 +36,34 @@ use serde::{Deserialize, Serialize};
 pub enum HierarchyError {
     /// The file does not exist.
     #[error("hierarchy file {file} does not exist")]
-    Missing { file: String },
+    Missing {
+        /// The file.
+        file: String,
+    },
     /// The file could not be read.
     #[error("cannot read hierarchy file {file}: {cause}")]
-    Io { file: String, cause: std::io::Error },
+    Io {
+        /// The file.
+        file: String,
+        /// Why it failed.
+        cause: std::io::Error,
+    },
     /// The file is not valid TOML of the expected shape.
     #[error("hierarchy file {file}: {message}")]
-    Parse { file: String, message: String },
+    Parse {
+        /// The file.
+        file: String,
+        /// What is wrong.
+        message: String,
+    },
     /// The hierarchy is structurally invalid.
     #[error("hierarchy {file}: node `{node}`: {message}")]
     Invalid {
+        /// The file.
         file: String,
+        /// The node.
         node: String,
+        /// What is wrong.
         message: String,
     },
 }

@@ -28,7 +28,12 @@ pub use reward::{IntrinsicKind, LevelReturns, RewardConfig};
 pub enum PolicyError {
     /// A model setting is invalid.
     #[error("config field `{field}`: {message}")]
-    Config { field: String, message: String },
+    Config {
+        /// The config field.
+        field: String,
+        /// What is wrong.
+        message: String,
+    },
     /// The hierarchy is invalid.
     #[error(transparent)]
     Hierarchy(#[from] HierarchyError),

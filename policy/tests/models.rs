@@ -16,6 +16,9 @@ thread_local! {
 fn allocs() -> usize {
     ALLOCS.with(|c| c.get())
 }
+// SAFETY: every call is forwarded to the system allocator unchanged; the
+// counter touches only a thread-local cell (`try_with`: no allocation, no
+// panic during thread teardown).
 unsafe impl GlobalAlloc for Counting {
     unsafe fn alloc(&self, l: Layout) -> *mut u8 {
         let _ = ALLOCS.try_with(|c| c.set(c.get() + 1));

@@ -16,13 +16,26 @@ use fgrl_trainer::OptimizerConfig;
 pub enum ConfigError {
     /// The file does not exist.
     #[error("config file {path} does not exist")]
-    Missing { path: String },
+    Missing {
+        /// The file.
+        path: String,
+    },
     /// The file could not be read.
     #[error("cannot read config {path}: {cause}")]
-    Io { path: String, cause: std::io::Error },
+    Io {
+        /// The file.
+        path: String,
+        /// Why it failed.
+        cause: std::io::Error,
+    },
     /// The file or an override is not valid.
     #[error("config {path}: {message}")]
-    Invalid { path: String, message: String },
+    Invalid {
+        /// The file.
+        path: String,
+        /// What is wrong.
+        message: String,
+    },
 }
 
 /// The `[run]` table: the training schedule.

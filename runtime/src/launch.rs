@@ -157,6 +157,7 @@ impl LaunchPlan {
         if role == "trainer" && self.quiet {
             c.arg("--quiet");
         }
+        c.env(crate::logging::EVENTS_ENV, self.run_dir.join(LAUNCH_LOG));
         die_with_parent(&mut c);
         c
     }
@@ -292,39 +293,9 @@ fn terminate(children: &mut [Running]) {
     }
 }
 
-/// The supervisor's notes: stderr and `RUN_DIR/launch.log` (appended).
-struct Log {
-    file: Option<std::fs::File>,
-    t0: Instant,
-}
-
-impl Log {
-    fn open(run_dir: &Path) -> Self {
-        let file = std::fs::create_dir_all(run_dir)
-            .and_then(|_| {
-                std::fs::OpenOptions::new()
-                    .create(true)
-                    .append(true)
-                    .open(run_dir.join(LAUNCH_LOG))
-            })
-            .ok();
-        Log {
-            file,
-            t0: Instant::now(),
-        }
-    }
-
-    fn note(&mut self, msg: &str) {
-        use std::io::Write;
-        eprintln!("fgrl launch: {msg}");
-        if let Some(f) = self.file.as_mut() {
-            let _ = writeln!(f, "{:.3} {msg}", self.t0.elapsed().as_secs_f64());
-        }
-    }
-}
-
-/// The supervisor's log in the run folder: one line per start, death and
-/// restart, with seconds since the launch.
+/// The run's event file in its folder: JSON lines of the supervisor's and
+/// its processes' events (deaths, restarts, lost simulators, requeues,
+/// refusals), read with [`crate::logging::read_events`].
 pub const LAUNCH_LOG: &str = "launch.log";
 
 impl LaunchPlan {
@@ -391,7 +362,10 @@ fn spawn(plan: &LaunchPlan, exe: &Path, role: Role, restart: bool) -> Result<Chi
 pub fn launch(plan: &LaunchPlan, stop: Arc<AtomicBool>) -> Result<bool, LaunchError> {
     let removed = cleanup_dead_nodes(&plan.run_id)?;
     if removed > 0 {
-        eprintln!(
+        tracing::info!(
+            event = "leftovers_removed",
+            processes = removed,
+            run_id = %plan.run_id,
             "fgrl launch: removed the leftovers of {removed} dead process(es) of run {}",
             plan.run_id
         );
@@ -419,15 +393,58 @@ fn supervise(plan: &LaunchPlan, stop: Arc<AtomicBool>) -> Result<bool, LaunchErr
         role: "fgrl".into(),
         cause,
     })?;
+    if std::fs::create_dir_all(&plan.run_dir).is_ok() {
+        if let Err(e) = crate::logging::write_events_to(&plan.run_dir.join(LAUNCH_LOG)) {
+            tracing::warn!(
+                "fgrl launch: cannot write {}: {e}",
+                plan.run_dir.join(LAUNCH_LOG).display()
+            );
+        }
+    }
+    let mut children = start_all(plan, &exe)?;
+    loop {
+        if stop.load(Ordering::SeqCst) {
+            terminate(&mut children);
+            return match children[0].status.and_then(|s| s.code()) {
+                Some(0) => Ok(true),
+                _ => Ok(false),
+            };
+        }
+        reap(&mut children);
+        // The trainer decides: 0 = finished, 130 = interrupted, else it crashed.
+        if let Some(s) = children[0]
+            .status
+            .filter(|s| matches!(s.code(), Some(0) | Some(130)))
+        {
+            let t0 = Instant::now();
+            while children.iter().any(|c| c.status.is_none()) && t0.elapsed() < GRACE {
+                reap(&mut children);
+                std::thread::sleep(Duration::from_millis(20));
+            }
+            terminate(&mut children);
+            return Ok(s.code() == Some(0));
+        }
+        for k in 0..children.len() {
+            if let Err(e) = tend(plan, &exe, &mut children[k]) {
+                terminate(&mut children);
+                return Err(e);
+            }
+        }
+        std::thread::sleep(Duration::from_millis(20));
+    }
+}
+
+/// Starts every process of the plan: the trainer first, then the policy,
+/// the simulators and the external seats' command.
+fn start_all(plan: &LaunchPlan, exe: &Path) -> Result<Vec<Running>, LaunchError> {
     let mut roles = vec![Role::Trainer, Role::Policy];
     roles.extend((0..plan.graph.simulators).map(Role::Sim));
     if plan.graph.external_command.is_some() {
         roles.extend((0..plan.graph.external_seats).map(Role::External));
     }
-    let mut log = Log::open(&plan.run_dir);
     let mut children: Vec<Running> = Vec::new();
     for role in roles {
-        match spawn(plan, &exe, role, false) {
+        match spawn(plan, exe, role, false) {
             Ok(child) => children.push(Running {
                 role,
                 child,
@@ -444,133 +461,126 @@ fn supervise(plan: &LaunchPlan, stop: Arc<AtomicBool>) -> Result<bool, LaunchErr
             }
         }
     }
-    let window = plan.graph.restart_window;
-    loop {
-        if stop.load(Ordering::SeqCst) {
-            terminate(&mut children);
-            return match children[0].status.and_then(|s| s.code()) {
-                Some(0) => Ok(true),
-                _ => Ok(false),
-            };
+    Ok(children)
+}
+
+/// Notes the exit status of every child that has ended.
+fn reap(children: &mut [Running]) {
+    for c in children.iter_mut().filter(|c| c.status.is_none()) {
+        if let Ok(Some(s)) = c.child.try_wait() {
+            c.status = Some(s);
         }
-        for c in children.iter_mut().filter(|c| c.status.is_none()) {
-            if let Ok(Some(s)) = c.child.try_wait() {
-                c.status = Some(s);
-            }
-        }
-        // The trainer decides: 0 = finished, 130 = interrupted, else it crashed.
-        if let Some(s) = children[0]
-            .status
-            .filter(|s| matches!(s.code(), Some(0) | Some(130)))
-        {
-            let t0 = Instant::now();
-            while children.iter().any(|c| c.status.is_none()) && t0.elapsed() < GRACE {
-                for c in children.iter_mut().filter(|c| c.status.is_none()) {
-                    if let Ok(Some(st)) = c.child.try_wait() {
-                        c.status = Some(st);
-                    }
-                }
-                std::thread::sleep(Duration::from_millis(20));
-            }
-            terminate(&mut children);
-            return Ok(s.code() == Some(0));
-        }
-        for k in 0..children.len() {
-            let Some(status) = children[k].status else {
-                continue;
-            };
-            let role = children[k].role;
-            if let Some(at) = children[k].restart_at {
-                if Instant::now() >= at {
-                    match spawn(plan, &exe, role, true) {
-                        Ok(child) => {
-                            children[k].child = child;
-                            children[k].status = None;
-                            children[k].restart_at = None;
-                            children[k].started = Instant::now();
-                            children[k].mark_at_start = progress_mark(&plan.run_dir);
-                        }
-                        Err(e) => {
-                            terminate(&mut children);
-                            return Err(e);
-                        }
-                    }
-                }
-                continue;
-            }
-            if status.success() && role != Role::Trainer {
-                continue; // stopped when told to (the run is ending)
-            }
-            // fgrl's own processes say so by their exit code (an external
-            // command's codes are its own).
-            if status.code() == Some(crate::exit::FATAL) && !matches!(role, Role::External(_)) {
-                log.note(&format!(
-                    "{role} failed for a reason a restart does not fix (its error is above); stopping the run"
-                ));
-                terminate(&mut children);
-                return Err(LaunchError::Fatal {
-                    role: role.to_string(),
-                    run_dir: plan.run_dir.clone(),
-                });
-            }
-            let progressed = progress_mark(&plan.run_dir) != children[k].mark_at_start;
-            let in_a_row = count_failed_start(&mut children[k].failed_starts, progressed);
-            if in_a_row > plan.graph.max_restarts {
-                log.note(&format!(
-                    "{role} died ({}), {in_a_row} time(s) in a row without the run completing a generation; giving up (processes.max_restarts = {})",
-                    describe(&status),
-                    plan.graph.max_restarts
-                ));
-                terminate(&mut children);
-                return Err(LaunchError::FailedStarts {
-                    role: role.to_string(),
-                    deaths: in_a_row,
-                    last: describe(&status),
-                    run_dir: plan.run_dir.clone(),
-                });
-            }
-            let now = Instant::now();
-            let restarts = &mut children[k].restarts;
-            while restarts.front().is_some_and(|t| now - *t > window) {
-                restarts.pop_front();
-            }
-            if restarts.len() >= plan.graph.max_restarts {
-                let n = restarts.len() + 1;
-                log.note(&format!(
-                    "{role} died ({}), {n} time(s) within {:.0} s; giving up (processes.max_restarts = {})",
-                    describe(&status),
-                    window.as_secs_f64(),
-                    plan.graph.max_restarts
-                ));
-                terminate(&mut children);
-                return Err(LaunchError::GaveUp {
-                    role: role.to_string(),
-                    deaths: n,
-                    window_secs: window.as_secs_f64(),
-                    last: describe(&status),
-                    run_dir: plan.run_dir.clone(),
-                });
-            }
-            restarts.push_back(now);
-            let n = restarts.len();
-            let delay = if now - children[k].started >= HEALTHY_UPTIME {
-                Duration::ZERO
-            } else {
-                restart_delay(n)
-            };
-            let when = if delay.is_zero() {
-                String::new()
-            } else {
-                format!(" in {:.1} s", delay.as_secs_f64())
-            };
-            log.note(&format!(
-                "{role} died ({}); starting it again{when} (restart {n} of at most {} within {:.0} s)",
-                describe(&status),
-                plan.graph.max_restarts,
-                window.as_secs_f64()
-            ));
-            children[k].restart_at = Some(now + delay);
-        }
-        std::thread::sleep(Duration::from_millis(20));
     }
+}
+
+/// Looks after one child: starts it again when its restart is due, or
+/// decides what its death means (a restart, or the end of the run).
+fn tend(plan: &LaunchPlan, exe: &Path, c: &mut Running) -> Result<(), LaunchError> {
+    let Some(status) = c.status else {
+        return Ok(());
+    };
+    let role = c.role;
+    if let Some(at) = c.restart_at {
+        if Instant::now() >= at {
+            c.child = spawn(plan, exe, role, true)?;
+            c.status = None;
+            c.restart_at = None;
+            c.started = Instant::now();
+            c.mark_at_start = progress_mark(&plan.run_dir);
+            tracing::info!(
+                event = "restarted",
+                role = %role,
+                restart = c.restarts.len(),
+                pid = c.child.id(),
+                "fgrl launch: {role} started again (pid {})",
+                c.child.id()
+            );
+        }
+        return Ok(());
+    }
+    if status.success() && role != Role::Trainer {
+        return Ok(()); // stopped when told to (the run is ending)
+    }
+    let died = describe(&status);
+    // fgrl's own processes say so by their exit code (an external
+    // command's codes are its own).
+    if status.code() == Some(crate::exit::FATAL) && !matches!(role, Role::External(_)) {
+        tracing::error!(
+            event = "fatal",
+            role = %role,
+            status = %died,
+            "fgrl launch: {role} failed for a reason a restart does not fix (its error is above); stopping the run"
+        );
+        return Err(LaunchError::Fatal {
+            role: role.to_string(),
+            run_dir: plan.run_dir.clone(),
+        });
+    }
+    let max = plan.graph.max_restarts;
+    let progressed = progress_mark(&plan.run_dir) != c.mark_at_start;
+    let in_a_row = count_failed_start(&mut c.failed_starts, progressed);
+    if in_a_row > max {
+        tracing::error!(
+            event = "gave_up",
+            why = "failed_starts",
+            role = %role,
+            status = %died,
+            deaths = in_a_row,
+            "fgrl launch: {role} died ({died}), {in_a_row} time(s) in a row without the run completing a generation; giving up (processes.max_restarts = {max})"
+        );
+        return Err(LaunchError::FailedStarts {
+            role: role.to_string(),
+            deaths: in_a_row,
+            last: died,
+            run_dir: plan.run_dir.clone(),
+        });
+    }
+    let window = plan.graph.restart_window;
+    let now = Instant::now();
+    while c.restarts.front().is_some_and(|t| now - *t > window) {
+        c.restarts.pop_front();
+    }
+    if c.restarts.len() >= max {
+        let n = c.restarts.len() + 1;
+        tracing::error!(
+            event = "gave_up",
+            why = "restart_window",
+            role = %role,
+            status = %died,
+            deaths = n,
+            "fgrl launch: {role} died ({died}), {n} time(s) within {:.0} s; giving up (processes.max_restarts = {max})",
+            window.as_secs_f64()
+        );
+        return Err(LaunchError::GaveUp {
+            role: role.to_string(),
+            deaths: n,
+            window_secs: window.as_secs_f64(),
+            last: died,
+            run_dir: plan.run_dir.clone(),
+        });
+    }
+    c.restarts.push_back(now);
+    let n = c.restarts.len();
+    let delay = if now - c.started >= HEALTHY_UPTIME {
+        Duration::ZERO
+    } else {
+        restart_delay(n)
+    };
+    let when = if delay.is_zero() {
+        String::new()
+    } else {
+        format!(" in {:.1} s", delay.as_secs_f64())
+    };
+    tracing::warn!(
+        event = "died",
+        role = %role,
+        status = %died,
+        restart = n,
+        max_restarts = max,
+        delay_s = delay.as_secs_f64(),
+        "fgrl launch: {role} died ({died}); starting it again{when} (restart {n} of at most {max} within {:.0} s)",
+        window.as_secs_f64()
+    );
+    c.restart_at = Some(now + delay);
+    Ok(())
 }

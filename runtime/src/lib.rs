@@ -10,7 +10,8 @@
 //! benchmarks ([`bench`](mod@bench)), the role processes of the multi-process
 //! runtime ([`roles`]: simulator, policy, trainer), the supervisor
 //! ([`launch`]), its command line ([`cli`]), the latency report
-//! ([`profile`]) and the exit codes ([`exit`]). The wire protocol, the
+//! ([`profile`]), logs and events ([`logging`]) and the exit codes
+//! ([`exit`]). The wire protocol, the
 //! shared-memory data plane and the simulator side are the `fgrl-ipc` crate.
 //! The cargo feature `mujoco` (default) adds the modular MuJoCo environments
 //! (`env.kind = "mujoco"`).
@@ -29,6 +30,7 @@ pub mod config;
 pub mod exit;
 pub mod external;
 pub mod launch;
+pub mod logging;
 pub mod metrics;
 pub mod processes;
 pub mod profile;

@@ -245,6 +245,19 @@ fn main() {
     }
 }
 
+impl Command {
+    /// How this process names itself in the run's event file.
+    fn process_name(&self) -> &'static str {
+        match self {
+            Command::Launch(_) => "launch",
+            Command::Sim(_) | Command::BenchChaosSim { .. } => "sim",
+            Command::Policy(_) => "policy",
+            Command::Trainer(_) => "trainer",
+            _ => "fgrl",
+        }
+    }
+}
+
 /// First Ctrl-C: finish the current generation, checkpoint, stop. Second: stop now
 /// (the previous checkpoint is intact; resume repeats the unfinished generation).
 fn install_ctrl_c() -> Result<Arc<AtomicBool>> {
@@ -266,6 +279,7 @@ fn install_ctrl_c() -> Result<Arc<AtomicBool>> {
 
 fn real_main() -> Result<()> {
     let cli = Cli::parse();
+    fgrl_runtime::logging::init(cli.command.process_name());
     let code = match cli.command {
         Command::Launch(a) => fgrl_runtime::cli::launch_cmd(a)?,
         Command::Sim(a) => fgrl_runtime::cli::sim(a)?,

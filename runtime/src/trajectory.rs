@@ -55,7 +55,12 @@ pub enum TrajectoryError {
     Run(#[from] TrainError),
     /// The trajectory file could not be written.
     #[error("cannot write trajectory {path}: {cause}")]
-    Io { path: String, cause: std::io::Error },
+    Io {
+        /// The file.
+        path: String,
+        /// Why it failed.
+        cause: std::io::Error,
+    },
 }
 
 /// What was written.

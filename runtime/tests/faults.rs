@@ -14,6 +14,7 @@ use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
 
+use fgrl_runtime::logging::{read_events, LoggedEvent};
 use fgrl_runtime::metrics::without_timing;
 
 const FGRL: &str = env!("CARGO_BIN_EXE_fgrl");
@@ -181,15 +182,30 @@ impl Launched {
     }
 }
 
+/// The run's events (`launch.log`: the launcher's and its processes').
+fn events(dir: &Path) -> Vec<LoggedEvent> {
+    read_events(&dir.join("launch.log"))
+}
+
 /// Episodes the policy said it would run again after losing a simulator.
-fn rerun_episodes(err: &str) -> Vec<usize> {
-    err.lines()
-        .filter(|l| l.contains("lost simulator"))
-        .filter_map(|l| {
-            let (_, rest) = l.rsplit_once("; ")?;
-            rest.split_whitespace().next()?.parse().ok()
-        })
+fn rerun_episodes(dir: &Path) -> Vec<u64> {
+    events(dir)
+        .iter()
+        .filter(|e| e.kind() == Some("lost_simulator"))
+        .filter_map(|e| e.u64("requeued"))
         .collect()
+}
+
+/// The launcher saw `role` die of SIGKILL and is starting it again (a
+/// `died` event is logged only with a restart scheduled).
+fn killed_and_restarted(dir: &Path, role: &str) -> bool {
+    events(dir).iter().any(|e| {
+        e.kind() == Some("died")
+            && e.process() == Some("launch")
+            && e.str("role") == Some(role)
+            && e.str("status") == Some("signal 9 (SIGKILL)")
+            && e.u64("restart").is_some()
+    })
 }
 
 fn launch_log(dir: &Path) -> String {
@@ -206,13 +222,12 @@ fn a_simulator_killed_mid_generation_is_replaced_and_its_episodes_run_again() {
     run.wait_generations(3);
     run.signal(&["sim", "--index", "1"], libc::SIGKILL);
     let (err, dir) = run.finish(true);
-    let log = launch_log(&dir);
     assert!(
-        log.contains("sim 0 died (signal 9 (SIGKILL)); starting it again")
-            && log.contains("sim 1 died (signal 9 (SIGKILL)); starting it again"),
-        "{log}"
+        killed_and_restarted(&dir, "sim 0") && killed_and_restarted(&dir, "sim 1"),
+        "{}",
+        launch_log(&dir)
     );
-    let again = rerun_episodes(&err);
+    let again = rerun_episodes(&dir);
     assert_eq!(again.len(), 2, "two simulators lost:\n{err}");
     assert!(
         again.iter().all(|&n| n > 0),
@@ -243,7 +258,7 @@ fn a_hung_simulator_is_found_by_the_timeout_killed_and_replaced() {
         "{err}"
     );
     assert!(
-        launch_log(&dir).contains("sim 1 died (signal 9 (SIGKILL)); starting it again"),
+        killed_and_restarted(&dir, "sim 1"),
         "the policy killed it, the launcher replaced it:\n{}",
         launch_log(&dir)
     );
@@ -258,15 +273,13 @@ fn a_killed_policy_is_restarted_and_sent_the_current_parameters() {
     run.wait_generations(2);
     run.signal(&["policy"], libc::SIGKILL);
     let (err, dir) = run.finish(true);
+    assert!(killed_and_restarted(&dir, "policy"), "{}", launch_log(&dir));
     assert!(
-        launch_log(&dir).contains("policy died (signal 9 (SIGKILL)); starting it again"),
-        "{}",
+        events(&dir)
+            .iter()
+            .any(|e| e.kind() == Some("resent") && e.process() == Some("trainer")),
+        "the trainer sent its batch to the new policy:\n{err}\n{}",
         launch_log(&dir)
-    );
-    assert!(
-        err.contains("fgrl trainer: the policy process was restarted; sending generation")
-            || err.contains("fgrl trainer: no policy process acknowledged generation"),
-        "{err}"
     );
     assert_eq!(figures(&dir), want);
 }
@@ -280,7 +293,7 @@ fn a_killed_trainer_resumes_from_its_checkpoint() {
     run.signal(&["trainer"], libc::SIGKILL);
     let (_err, dir) = run.finish(true);
     assert!(
-        launch_log(&dir).contains("trainer died (signal 9 (SIGKILL)); starting it again"),
+        killed_and_restarted(&dir, "trainer"),
         "{}",
         launch_log(&dir)
     );

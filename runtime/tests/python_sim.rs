@@ -395,16 +395,21 @@ fn killed_python_simulators_and_policies_are_survived() {
         "python_sim: kill run took {secs:.1} s (simulator killed after {sim_killed_at} generation(s), policy after {policy_killed_at})"
     );
     let log = std::fs::read_to_string(out.join("launch.log")).unwrap();
+    let events = fgrl_runtime::logging::read_events(&out.join("launch.log"));
+    let died = |role: &str| {
+        events.iter().any(|e| {
+            e.kind() == Some("died")
+                && e.str("role") == Some(role)
+                && e.str("status") == Some("signal 9 (SIGKILL)")
+        })
+    };
+    assert!(died("external simulator 0"), "{log}\n{err}");
     assert!(
-        log.contains("external simulator 0 died (signal 9 (SIGKILL)); starting it again"),
+        events.iter().any(|e| e.kind() == Some("lost_simulator")),
         "{log}\n{err}"
     );
-    assert!(err.contains("lost simulator"), "{err}");
     if policy_killed_at < generations as usize {
-        assert!(
-            log.contains("policy died (signal 9 (SIGKILL))"),
-            "{log}\n{err}"
-        );
+        assert!(died("policy"), "{log}\n{err}");
         assert!(
             err.contains(&format!(
                 "the policy of run {run_id} went away; joining again"

@@ -1,7 +1,11 @@
 //! # fgrl-sim: environments
 //!
-//! Owns the environment interface ([`Env`]) and the environments themselves
-//! (the synthetic graph clustering task in [`clustering`]). An environment
+//! Owns the environment interface ([`Env`]) and the environments themselves:
+//! the synthetic graph clustering task ([`clustering`], with its MinCut
+//! reward and the NMI and success [`metrics`]) and, with the cargo feature
+//! `mujoco`, the modular MuJoCo agents of the SMP benchmark (`mujoco`:
+//! per-limb observations and actions on Humanoid-2D-9, Walker-7, Hopper-5
+//! and HalfCheetah-7, from the project's own model files). An environment
 //! exposes its agent graph (nodes, undirected edges, static node features),
 //! writes one f32 observation row per node, takes one action row per node and
 //! returns the extrinsic reward with terminated / truncated flags.
@@ -42,9 +46,15 @@ impl AgentGraph {
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
 pub enum ActionSpace {
     /// One choice among `n`; the action row holds the chosen index as f32.
-    Discrete { n: usize },
+    Discrete {
+        /// Number of choices.
+        n: usize,
+    },
     /// `dim` continuous values in [-1, 1].
-    Continuous { dim: usize },
+    Continuous {
+        /// Values per node.
+        dim: usize,
+    },
 }
 
 impl ActionSpace {
@@ -151,18 +161,43 @@ pub trait Env: Send {
 pub enum SimError {
     /// A model or graph file does not exist (`what` says which kind).
     #[error("{what} {path} does not exist")]
-    Missing { what: &'static str, path: String },
+    Missing {
+        /// What is missing.
+        what: &'static str,
+        /// The file.
+        path: String,
+    },
     /// A graph file could not be read or written.
     #[error("cannot access graph file {path}: {cause}")]
-    GraphIo { path: String, cause: std::io::Error },
+    GraphIo {
+        /// The file.
+        path: String,
+        /// Why it failed.
+        cause: std::io::Error,
+    },
     /// A graph file is not valid.
     #[error("graph file {path}: {message}")]
-    GraphFormat { path: String, message: String },
+    GraphFormat {
+        /// The file.
+        path: String,
+        /// What is wrong.
+        message: String,
+    },
     /// A MuJoCo model file is not valid (MuJoCo rejects it, or it does not
     /// have the modular layout).
     #[error("MuJoCo model file {path}: {message}")]
-    ModelFormat { path: String, message: String },
+    ModelFormat {
+        /// The file.
+        path: String,
+        /// What is wrong.
+        message: String,
+    },
     /// A parameter is out of its allowed range.
     #[error("environment parameter `{field}`: {message}")]
-    BadParameter { field: String, message: String },
+    BadParameter {
+        /// The config field.
+        field: String,
+        /// What is wrong.
+        message: String,
+    },
 }

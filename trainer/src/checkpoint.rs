@@ -20,10 +20,20 @@ pub const CHECKPOINT_FORMAT: u32 = 1;
 pub enum CheckpointError {
     /// Reading or writing failed.
     #[error("checkpoint {path}: {cause}")]
-    Io { path: String, cause: std::io::Error },
+    Io {
+        /// The file.
+        path: String,
+        /// Why it failed.
+        cause: std::io::Error,
+    },
     /// The file is not a checkpoint this version understands.
     #[error("checkpoint {path}: {message}")]
-    Format { path: String, message: String },
+    Format {
+        /// The file.
+        path: String,
+        /// What is wrong.
+        message: String,
+    },
 }
 
 /// The best parameters found so far (chosen by the top level's evaluation return).

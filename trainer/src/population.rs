@@ -97,7 +97,12 @@ impl Default for OptimizerConfig {
 pub enum TrainerError {
     /// An optimiser failed.
     #[error("CMA-ES of level {level}: {cause}")]
-    Cma { level: usize, cause: CmaError },
+    Cma {
+        /// The hierarchy level.
+        level: usize,
+        /// Why it failed.
+        cause: CmaError,
+    },
     /// Returns do not fit the generation.
     #[error("returns: {0}")]
     Returns(String),

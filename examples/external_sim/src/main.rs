@@ -66,6 +66,15 @@ struct Args {
 const ME: &str = "fgrl-external-sim";
 
 fn main() {
+    // fgrl-ipc reports through `tracing` (a lost policy, a refused join):
+    // print its events on stderr, filtered by RUST_LOG (default info).
+    tracing_subscriber::fmt()
+        .with_env_filter(
+            tracing_subscriber::EnvFilter::try_from_default_env()
+                .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info")),
+        )
+        .with_writer(std::io::stderr)
+        .init();
     let args = Args::parse();
     std::process::exit(run(args));
 }

@@ -223,7 +223,9 @@ fn serve_in(
         match end {
             SessionEnd::Shutdown => return Ok(()),
             SessionEnd::PolicyGone => {
-                eprintln!(
+                tracing::warn!(
+                    event = "policy_gone",
+                    simulator = %agent.name,
                     "fgrl simulator {}: the policy of run {run_id} went away; joining again",
                     agent.name
                 );
@@ -261,7 +263,7 @@ fn join(
             }
             check_peer(channels::REPLY, r.version, r.fingerprint).map_err(IpcError::Protocol)?;
             if r.max_steps != 0 && request.max_steps != 0 && r.max_steps != request.max_steps {
-                eprintln!(
+                tracing::warn!(
                     "fgrl simulator {}: run {run_id} limits episodes to {} steps, this simulator to {}; the run's limit is what its figures assume",
                     get_name(&request.name),
                     r.max_steps,

@@ -15,6 +15,10 @@
 //! * [`client`]: the simulator side ([`client::serve`]), for `fgrl sim` and
 //!   for simulators written in Rust outside fgrl.
 //!
+//! It reports what happens to a session (a policy gone, a refused join)
+//! through `tracing` events with an `event` field; a simulator binary
+//! installs a subscriber to see them (the example simulator prints them).
+//!
 //! Must not touch: policies, optimisers, run configs, run folders (beyond a
 //! process's own profile file). It knows environments only through
 //! [`fgrl_sim::Env`] and [`fgrl_sim::EnvSpec`], so a simulator built on it

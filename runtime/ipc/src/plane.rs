@@ -274,7 +274,9 @@ impl RunNode {
         let config = run_config(run_id)?;
         let removed = cleanup_dead_nodes(run_id)?;
         if removed > 0 {
-            eprintln!(
+            tracing::info!(
+                event = "leftovers_removed",
+                processes = removed,
                 "fgrl {name}: removed the leftovers of {removed} dead process(es) of run {run_id}"
             );
         }

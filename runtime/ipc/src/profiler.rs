@@ -169,7 +169,7 @@ impl Profiler {
                     }
                     events = p.events;
                 }
-                Err(e) => eprintln!("fgrl {}: profile {e}; starting it again", self.role),
+                Err(e) => tracing::warn!("fgrl {}: profile {e}; starting it again", self.role),
             }
         }
         self.earlier = Some((hists, events));
@@ -218,7 +218,7 @@ impl Profiler {
         let Some(path) = self.path() else { return };
         self.load_earlier(&path);
         if let Err(e) = self.try_write(&path) {
-            eprintln!("fgrl {}: profile {}: {e}", self.role, path.display());
+            tracing::warn!("fgrl {}: profile {}: {e}", self.role, path.display());
         }
     }
 

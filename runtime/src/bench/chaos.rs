@@ -100,9 +100,9 @@ fn pid_of(launcher: u32, words: &[&str]) -> Option<i32> {
     })
 }
 
+/// Signals a child of the launcher this bench started.
 fn signal(pid: i32, sig: libc::c_int) -> bool {
-    // SAFETY: kill(2) on a child of the launcher this bench started.
-    unsafe { libc::kill(pid as libc::pid_t, sig) == 0 }
+    u32::try_from(pid).is_ok_and(|pid| crate::signal::kill(pid, sig).is_ok())
 }
 
 fn count(path: &Path, needle: &str) -> usize {
@@ -178,12 +178,11 @@ pub fn chaos_suite(opts: &ClusteringBench, log: &mut BenchLog) -> anyhow::Result
     }
     let survived = died_early.is_none();
     if survived {
-        // SAFETY: kill(2) on the launcher this bench started: stop it as Ctrl-C does.
-        unsafe { libc::kill(run.id() as libc::pid_t, libc::SIGINT) };
+        // The launcher this bench started: stop it as Ctrl-C does.
+        let _ = crate::signal::kill(run.id(), libc::SIGINT);
     }
     let st = run.wait()?;
-    // SAFETY: kill(2) on the bench's own simulator process.
-    unsafe { libc::kill(bad_sim.id() as libc::pid_t, libc::SIGTERM) };
+    let _ = crate::signal::kill(bad_sim.id(), libc::SIGTERM);
     bad_sim.wait().ok();
     let soak_wall = t0.elapsed().as_secs_f64();
     let rows = metrics_rows(&soaked);
@@ -224,7 +223,12 @@ pub fn chaos_suite(opts: &ClusteringBench, log: &mut BenchLog) -> anyhow::Result
     let same = metrics_rows(&calm) == rows;
 
     let err = tmp.path().join("soaked.err");
-    let launch_log = soaked.join(crate::launch::LAUNCH_LOG);
+    // What happened, from the run's events (not from message text).
+    let events = crate::logging::read_events(&soaked.join(crate::launch::LAUNCH_LOG));
+    let lost: Vec<_> = events
+        .iter()
+        .filter(|e| e.kind() == Some("lost_simulator"))
+        .collect();
     log.record("chaos.seconds", soak_wall, "s of faults");
     for (k, n) in kinds.iter().zip(injected) {
         log.record(&format!("chaos.injected.{k}"), n as f64, "faults");
@@ -239,17 +243,25 @@ pub fn chaos_suite(opts: &ClusteringBench, log: &mut BenchLog) -> anyhow::Result
     log.record("chaos.injected.total", total as f64, "faults");
     log.record(
         "chaos.dropped_for_bad_values",
-        count(&err, "(every value must be finite)") as f64,
+        lost.iter()
+            .filter(|e| {
+                e.str("reason")
+                    .is_some_and(|r| r.contains("must be finite"))
+            })
+            .count() as f64,
         "sessions the policy dropped for a non-finite value",
     );
     log.record(
         "chaos.lost_simulators",
-        count(&err, "lost simulator") as f64,
+        lost.len() as f64,
         "sessions the policy dropped (any reason)",
     );
     log.record(
         "chaos.restarts",
-        count(&launch_log, "starting it again") as f64,
+        events
+            .iter()
+            .filter(|e| e.kind() == Some("died") && e.process() == Some("launch"))
+            .count() as f64,
         "processes the launcher started again",
     );
     log.record(

@@ -131,7 +131,7 @@ pub fn pin_to_cpu(cpu: usize, who: &str) {
         libc::sched_setaffinity(0, std::mem::size_of::<libc::cpu_set_t>(), &set)
     };
     if rc != 0 {
-        eprintln!(
+        tracing::warn!(
             "fgrl {who}: could not pin to CPU {cpu}: {}",
             std::io::Error::last_os_error()
         );

@@ -172,7 +172,10 @@ impl IpcRunner {
                     if rh.has_batch != 0 && ours {
                         acked_by = Some(rh.policy_session);
                     } else if acked_by.is_some_and(|p| p != rh.policy_session) {
-                        eprintln!(
+                        tracing::warn!(
+                            event = "resent",
+                            why = "policy_restarted",
+                            generation = h.generation,
                             "fgrl trainer: the policy process was restarted; sending generation {} again",
                             h.generation
                         );
@@ -223,12 +226,18 @@ impl IpcRunner {
             }
             if acked_by.is_none() && sent_at.elapsed() > ACK_TIMEOUT && self.params_tx.connected() {
                 if std::mem::take(&mut policy_lost) {
-                    eprintln!(
+                    tracing::warn!(
+                        event = "resent",
+                        why = "policy_restarted",
+                        generation = h.generation,
                         "fgrl trainer: the policy process was restarted; sending generation {} again",
                         h.generation
                     );
                 } else {
-                    eprintln!(
+                    tracing::warn!(
+                        event = "resent",
+                        why = "no_ack",
+                        generation = h.generation,
                         "fgrl trainer: no policy process acknowledged generation {} within {:.0} s; sending generation {} again",
                         h.generation,
                         ACK_TIMEOUT.as_secs_f64(),
@@ -290,7 +299,7 @@ impl EpisodeRunner for IpcRunner {
     }
     fn finish(&mut self) {
         if let Err(e) = self.shutdown() {
-            eprintln!("fgrl trainer: could not tell the other processes to stop: {e}");
+            tracing::warn!("fgrl trainer: could not tell the other processes to stop: {e}");
         }
     }
 }

@@ -504,7 +504,7 @@ impl Tracker {
             // The run folders are the truth; a failed index write only
             // delays what the index shows.
             if let Err(e) = self.index.write(&self.dir) {
-                tracing::warn!(error = %e, "sweep index not written");
+                tracing::warn!(error = %e, "fgrl sweep: the sweep index was not written: {e}");
             }
             self.last_write = Instant::now();
         }
@@ -599,54 +599,17 @@ pub fn run(
     let queue: Mutex<VecDeque<usize>> = Mutex::new(order.into_iter().collect());
     observe(&tracker.lock().expect("tracker lock").snapshot(None));
     let finished_now = std::sync::atomic::AtomicUsize::new(0);
+    let work = Workers {
+        plan,
+        queue: &queue,
+        tracker: &tracker,
+        stop,
+        observe,
+        finished_now: &finished_now,
+    };
     std::thread::scope(|scope| {
         for _ in 0..parallel.max(1) {
-            scope.spawn(|| loop {
-                if stop.load(Ordering::SeqCst) {
-                    return;
-                }
-                let Some(i) = queue.lock().expect("queue lock").pop_front() else {
-                    return;
-                };
-                let (cell, cfg) = &plan.cells[i];
-                let name = cell.name.clone();
-                {
-                    let mut t = tracker.lock().expect("tracker lock");
-                    t.index.cells[i].status = CellStatus::Running;
-                    t.index.cells[i].error = None;
-                    t.save(true);
-                    observe(&t.snapshot(Some(format!("{name}: started"))));
-                }
-                let result = run_cell(&plan.dir.join(&name), cfg, stop, &|gens, steps, secs| {
-                    let mut t = tracker.lock().expect("tracker lock");
-                    let c = &mut t.index.cells[i];
-                    c.generations_done = gens;
-                    c.env_steps_done = steps;
-                    c.seconds = secs;
-                    t.save(false);
-                    observe(&t.snapshot(None));
-                });
-                let mut t = tracker.lock().expect("tracker lock");
-                let event = match result {
-                    Ok(true) => {
-                        t.index.cells[i].status = CellStatus::Finished;
-                        finished_now.fetch_add(1, Ordering::SeqCst);
-                        format!("{name}: finished")
-                    }
-                    Ok(false) => {
-                        t.index.cells[i].status = CellStatus::Interrupted;
-                        format!("{name}: interrupted")
-                    }
-                    Err(e) => {
-                        t.index.cells[i].status = CellStatus::Failed;
-                        t.index.cells[i].error = Some(e.clone());
-                        tracing::error!(cell = %name, error = %e, "sweep cell failed");
-                        format!("{name}: failed: {e}")
-                    }
-                };
-                t.save(true);
-                observe(&t.snapshot(Some(event)));
-            });
+            scope.spawn(|| work.take_cells());
         }
     });
     let t = tracker.into_inner().expect("tracker lock");
@@ -674,6 +637,78 @@ pub fn run(
             .all(|c| c.status == CellStatus::Finished),
         finished_now: finished_now.into_inner(),
     })
+}
+
+/// The cell runners of [`run`]: each takes cells from the queue until it is
+/// empty or the sweep is stopped.
+struct Workers<'a> {
+    plan: &'a SweepPlan,
+    queue: &'a Mutex<VecDeque<usize>>,
+    tracker: &'a Mutex<Tracker>,
+    stop: &'a AtomicBool,
+    observe: &'a (dyn Fn(&SweepProgress) + Sync),
+    finished_now: &'a std::sync::atomic::AtomicUsize,
+}
+
+impl Workers<'_> {
+    fn take_cells(&self) {
+        loop {
+            if self.stop.load(Ordering::SeqCst) {
+                return;
+            }
+            let Some(i) = self.queue.lock().expect("queue lock").pop_front() else {
+                return;
+            };
+            self.run_one(i);
+        }
+    }
+
+    /// Runs cell `i` and books its outcome in the index.
+    fn run_one(&self, i: usize) {
+        let (cell, cfg) = &self.plan.cells[i];
+        let name = cell.name.clone();
+        {
+            let mut t = self.tracker.lock().expect("tracker lock");
+            t.index.cells[i].status = CellStatus::Running;
+            t.index.cells[i].error = None;
+            t.save(true);
+            (self.observe)(&t.snapshot(Some(format!("{name}: started"))));
+        }
+        let result = run_cell(
+            &self.plan.dir.join(&name),
+            cfg,
+            self.stop,
+            &|gens, steps, secs| {
+                let mut t = self.tracker.lock().expect("tracker lock");
+                let c = &mut t.index.cells[i];
+                c.generations_done = gens;
+                c.env_steps_done = steps;
+                c.seconds = secs;
+                t.save(false);
+                (self.observe)(&t.snapshot(None));
+            },
+        );
+        let mut t = self.tracker.lock().expect("tracker lock");
+        let event = match result {
+            Ok(true) => {
+                t.index.cells[i].status = CellStatus::Finished;
+                self.finished_now.fetch_add(1, Ordering::SeqCst);
+                format!("{name}: finished")
+            }
+            Ok(false) => {
+                t.index.cells[i].status = CellStatus::Interrupted;
+                format!("{name}: interrupted")
+            }
+            Err(e) => {
+                t.index.cells[i].status = CellStatus::Failed;
+                t.index.cells[i].error = Some(e.clone());
+                tracing::error!(cell = %name, error = %e, "sweep cell {name} failed: {e}");
+                format!("{name}: failed: {e}")
+            }
+        };
+        t.save(true);
+        (self.observe)(&t.snapshot(Some(event)));
+    }
 }
 
 /// Wall seconds of a run folder's generations so far (from its metrics).

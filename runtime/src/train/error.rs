@@ -24,16 +24,27 @@ pub enum TrainError {
     NotARunFolder(PathBuf),
     /// Run-folder IO failed.
     #[error("{path}: {message}")]
-    RunDir { path: String, message: String },
+    RunDir {
+        /// The file.
+        path: String,
+        /// What is wrong.
+        message: String,
+    },
     /// An episode returned a NaN or infinite return; nothing was told to
     /// the optimisers (a restart would replay the same episode).
     #[error("generation {generation}: the {phase} episode {episode} of parameter set {set} returned {value} at level {level}; a non-finite return cannot be ranked, so the run was stopped before the update (its checkpoint, of the last generation completed, is intact); look for a NaN or infinite reward or observation in the environment")]
     NonFinite {
+        /// The generation.
         generation: u64,
+        /// Training or evaluation.
         phase: &'static str,
+        /// The parameter set.
         set: usize,
+        /// The episode.
         episode: usize,
+        /// The hierarchy level.
         level: usize,
+        /// The value.
         value: f64,
     },
     /// The episode runner stopped on a termination signal.

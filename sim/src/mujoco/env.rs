@@ -82,6 +82,124 @@ fn format_err(path: &Path, message: impl Into<String>) -> SimError {
     }
 }
 
+/// The environment parameters of a config a model cannot fix.
+fn check_config(config: &MujocoConfig) -> Result<(), SimError> {
+    if config.frame_skip == 0 {
+        return Err(bad_param("frame_skip", "must be at least 1"));
+    }
+    if config.max_steps == 0 {
+        return Err(bad_param("max_steps", "must be at least 1"));
+    }
+    if !(config.velocity_scale > 0.0 && config.velocity_scale.is_finite()) {
+        return Err(bad_param("velocity_scale", "must be a positive number"));
+    }
+    Ok(())
+}
+
+/// The planar root: slide (x), slide (z), hinge (y) at qpos 0..3 on the torso.
+fn check_root_joints(m: &MjModel, path: &Path) -> Result<(), SimError> {
+    let root_joints = [
+        MjtJoint::mjJNT_SLIDE,
+        MjtJoint::mjJNT_SLIDE,
+        MjtJoint::mjJNT_HINGE,
+    ];
+    let torso_jnt = (m.body_jntadr()[1], m.body_jntnum()[1]);
+    if torso_jnt.0 != 0
+        || torso_jnt.1 < 3
+        || m.jnt_type()[..3] != root_joints
+        || m.jnt_qposadr()[..3] != [0, 1, 2]
+    {
+        return Err(format_err(
+            path,
+            "the torso's first joints must be slide (x), slide (z), hinge (y) at qpos 0..3",
+        ));
+    }
+    Ok(())
+}
+
+fn body_name(m: &MjModel, b: usize) -> String {
+    m.id_to_name(MjtObjBase::mjOBJ_BODY, b)
+        .unwrap_or("")
+        .to_string()
+}
+
+/// One limb per body below the world: the torso, then every body with one
+/// limited hinge joint.
+fn limbs_of(
+    m: &MjModel,
+    path: &Path,
+    agent: Agent,
+    body_parent: &[usize],
+) -> Result<Vec<Limb>, SimError> {
+    let nbody = body_parent.len();
+    let jnt_type = m.jnt_type();
+    let name = |b: usize| body_name(m, b);
+    let mut limbs = Vec::with_capacity(nbody - 1);
+    let mut depth = vec![0usize; nbody];
+    for b in 1..nbody {
+        let body_name = name(b);
+        depth[b] = if b == 1 { 0 } else { depth[body_parent[b]] + 1 };
+        let joint = if b == 1 {
+            None
+        } else {
+            let (adr, num) = (m.body_jntadr()[b], m.body_jntnum()[b]);
+            if num != 1 || jnt_type[adr as usize] != MjtJoint::mjJNT_HINGE {
+                return Err(format_err(
+                    path,
+                    format!("body `{body_name}` must have exactly one hinge joint"),
+                ));
+            }
+            let j = adr as usize;
+            let range = m.jnt_range()[j];
+            if !m.jnt_limited()[j] || range[1].partial_cmp(&range[0]) != Some(Ordering::Greater) {
+                return Err(format_err(
+                    path,
+                    format!("the joint of body `{body_name}` needs a limited range"),
+                ));
+            }
+            Some((
+                m.jnt_qposadr()[j] as usize,
+                [range[0].to_degrees(), range[1].to_degrees()],
+            ))
+        };
+        limbs.push(Limb {
+            body: b,
+            joint,
+            limb_type: agent.limb_type(&body_name),
+            depth: depth[b] as f32,
+        });
+    }
+    Ok(limbs)
+}
+
+/// The node each actuator drives (one actuator per limb, none on the torso).
+fn actuator_nodes(m: &MjModel, path: &Path) -> Result<Vec<usize>, SimError> {
+    let name = |b: usize| body_name(m, b);
+    let nu = m.ffi().nu as usize;
+    let mut actuator_node = Vec::with_capacity(nu);
+    for u in 0..nu {
+        let joint = m.actuator_trnid()[u][0];
+        if m.actuator_trntype()[u] != MjtTrn::mjTRN_JOINT || joint < 0 {
+            return Err(format_err(path, format!("actuator {u} must drive a joint")));
+        }
+        let body = m.jnt_bodyid()[joint as usize] as usize;
+        if body < 2 {
+            return Err(format_err(
+                path,
+                format!("actuator {u} drives a torso joint"),
+            ));
+        }
+        if actuator_node.contains(&(body - 1)) {
+            return Err(format_err(
+                path,
+                format!("body `{}` has two actuators", name(body)),
+            ));
+        }
+        actuator_node.push(body - 1);
+    }
+    Ok(actuator_node)
+}
+
 fn bad_param(field: &str, message: impl Into<String>) -> SimError {
     SimError::BadParameter {
         field: field.to_string(),
@@ -156,15 +274,7 @@ impl ModularMujocoEnv {
     }
 
     fn describe(config: &MujocoConfig, m: &MjModel, path: &Path) -> Result<Shared, SimError> {
-        if config.frame_skip == 0 {
-            return Err(bad_param("frame_skip", "must be at least 1"));
-        }
-        if config.max_steps == 0 {
-            return Err(bad_param("max_steps", "must be at least 1"));
-        }
-        if !(config.velocity_scale > 0.0 && config.velocity_scale.is_finite()) {
-            return Err(bad_param("velocity_scale", "must be a positive number"));
-        }
+        check_config(config)?;
         let agent = config.agent;
         let nbody = m.ffi().nbody as usize;
         if nbody < 2 {
@@ -185,88 +295,10 @@ impl ModularMujocoEnv {
                 "the world must have exactly one child body (the torso)",
             ));
         }
-        let jnt_type = m.jnt_type();
-        let root_joints = [
-            MjtJoint::mjJNT_SLIDE,
-            MjtJoint::mjJNT_SLIDE,
-            MjtJoint::mjJNT_HINGE,
-        ];
-        let torso_jnt = (m.body_jntadr()[1], m.body_jntnum()[1]);
-        if torso_jnt.0 != 0
-            || torso_jnt.1 < 3
-            || jnt_type[..3] != root_joints
-            || m.jnt_qposadr()[..3] != [0, 1, 2]
-        {
-            return Err(format_err(
-                path,
-                "the torso's first joints must be slide (x), slide (z), hinge (y) at qpos 0..3",
-            ));
-        }
-
-        let name = |b: usize| {
-            m.id_to_name(MjtObjBase::mjOBJ_BODY, b)
-                .unwrap_or("")
-                .to_string()
-        };
-        let mut limbs = Vec::with_capacity(nbody - 1);
-        let mut depth = vec![0usize; nbody];
-        for b in 1..nbody {
-            let body_name = name(b);
-            depth[b] = if b == 1 { 0 } else { depth[body_parent[b]] + 1 };
-            let joint = if b == 1 {
-                None
-            } else {
-                let (adr, num) = (m.body_jntadr()[b], m.body_jntnum()[b]);
-                if num != 1 || jnt_type[adr as usize] != MjtJoint::mjJNT_HINGE {
-                    return Err(format_err(
-                        path,
-                        format!("body `{body_name}` must have exactly one hinge joint"),
-                    ));
-                }
-                let j = adr as usize;
-                let range = m.jnt_range()[j];
-                if !m.jnt_limited()[j] || range[1].partial_cmp(&range[0]) != Some(Ordering::Greater)
-                {
-                    return Err(format_err(
-                        path,
-                        format!("the joint of body `{body_name}` needs a limited range"),
-                    ));
-                }
-                Some((
-                    m.jnt_qposadr()[j] as usize,
-                    [range[0].to_degrees(), range[1].to_degrees()],
-                ))
-            };
-            limbs.push(Limb {
-                body: b,
-                joint,
-                limb_type: agent.limb_type(&body_name),
-                depth: depth[b] as f32,
-            });
-        }
-
-        let nu = m.ffi().nu as usize;
-        let mut actuator_node = Vec::with_capacity(nu);
-        for u in 0..nu {
-            let joint = m.actuator_trnid()[u][0];
-            if m.actuator_trntype()[u] != MjtTrn::mjTRN_JOINT || joint < 0 {
-                return Err(format_err(path, format!("actuator {u} must drive a joint")));
-            }
-            let body = m.jnt_bodyid()[joint as usize] as usize;
-            if body < 2 {
-                return Err(format_err(
-                    path,
-                    format!("actuator {u} drives a torso joint"),
-                ));
-            }
-            if actuator_node.contains(&(body - 1)) {
-                return Err(format_err(
-                    path,
-                    format!("body `{}` has two actuators", name(body)),
-                ));
-            }
-            actuator_node.push(body - 1);
-        }
+        check_root_joints(m, path)?;
+        let name = |b: usize| body_name(m, b);
+        let limbs = limbs_of(m, path, agent, &body_parent)?;
+        let actuator_node = actuator_nodes(m, path)?;
 
         let edges = (2..nbody).map(|b| (body_parent[b] - 1, b - 1)).collect();
         let graph = AgentGraph {

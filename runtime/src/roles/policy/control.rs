@@ -136,7 +136,11 @@ fn joins(ctx: &PolicyCtx<'_>, ports: &Ports<'_>, stop: &AtomicBool) -> Result<()
         match answer {
             Join::Repeat(r) => ports.reply_tx.send(0, |_| r)?,
             Join::Refused(message) => {
-                eprintln!(
+                tracing::warn!(
+                    event = "refused",
+                    simulator = %name,
+                    pid = req.pid,
+                    reason = %message,
                     "fgrl policy: refused simulator {name:?} (pid {}): {message}",
                     req.pid
                 );
@@ -168,9 +172,16 @@ fn joins(ctx: &PolicyCtx<'_>, ports: &Ports<'_>, stop: &AtomicBool) -> Result<()
                         .unwrap_or_else(|e| e.into_inner()),
                 );
                 ports.reply_tx.send(0, |_| reply)?;
-                eprintln!(
+                tracing::info!(
+                    event = "joined",
+                    simulator = %name,
+                    pid = req.pid,
+                    slots = link.num_slots,
+                    seat = link.seat,
                     "fgrl policy: simulator {name:?} (pid {}, {} slots) joined as seat {}",
-                    req.pid, link.num_slots, link.seat
+                    req.pid,
+                    link.num_slots,
+                    link.seat
                 );
             }
         }
@@ -199,7 +210,10 @@ fn params(ctx: &PolicyCtx<'_>, ports: &Ports<'_>) -> Result<bool, RoleError> {
                     ctx.prof.lock().unwrap_or_else(|e| e.into_inner()).write();
                 }
                 if let Some(old) = replaced {
-                    eprintln!(
+                    tracing::warn!(
+                        event = "batch_replaced",
+                        generation = h.generation,
+                        replaced = old,
                         "fgrl policy: generation {} from a new trainer session replaces generation {old}",
                         h.generation
                     );

@@ -88,9 +88,20 @@ impl PolicyCtx<'_> {
 /// Reports a dropped link; kills its process when the scheduler says so (a
 /// hung simulator the launcher manages: the launcher restarts it).
 fn report_lost(l: &Lost) {
-    eprintln!(
+    tracing::warn!(
+        event = "lost_simulator",
+        simulator = %l.name,
+        seat = l.seat,
+        pid = l.pid,
+        reason = %l.reason,
+        requeued = l.requeued,
+        killed = l.kill,
         "fgrl policy: lost simulator {:?} (seat {}, pid {}): {}; {} unfinished episode(s) will run again",
-        l.name, l.seat, l.pid, l.reason, l.requeued
+        l.name,
+        l.seat,
+        l.pid,
+        l.reason,
+        l.requeued
     );
     if l.kill {
         // A failure means it is gone already: the liveness check sees that.
