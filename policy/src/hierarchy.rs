@@ -189,11 +189,7 @@ impl Hierarchy {
         file: &str,
         worker_names: &[String],
     ) -> Result<Self, HierarchyError> {
-        let invalid = |node: &str, message: String| HierarchyError::Invalid {
-            file: file.to_string(),
-            node: node.to_string(),
-            message,
-        };
+        let invalid = |node: &str, message: String| invalid_at(file, node, message);
         if parsed.levels.is_empty() {
             return Err(invalid(
                 "-",
@@ -216,65 +212,14 @@ impl Hierarchy {
                 }
             }
         }
-        // Resolve children references; a reference to the same or a higher level is
-        // reported as a cycle when it closes one, otherwise as a level skip.
-        let mut resolved: Vec<Vec<Vec<(usize, usize)>>> = Vec::new();
-        for (li, fl) in parsed.levels.iter().enumerate() {
-            let level = li + 1;
-            let mut per_node = Vec::new();
-            for node in &fl.nodes {
-                let refs: Vec<(usize, usize)> =
-                    match &node.children {
-                        Children::All(s) if s == "all" => (0..level_names[level - 1].len())
-                            .map(|i| (level - 1, i))
-                            .collect(),
-                        Children::All(s) => {
-                            return Err(invalid(
-                                &node.name,
-                                format!("children = \"{s}\": expected a list or \"all\""),
-                            ))
-                        }
-                        Children::List(list) => {
-                            let mut out = Vec::new();
-                            for r in list {
-                                out.push(resolve(r, level - 1, &level_names, &where_is).map_err(
-                                    |m| invalid(&node.name, format!("child `{r}`: {m}")),
-                                )?);
-                            }
-                            out
-                        }
-                    };
-                if refs.is_empty() {
-                    return Err(invalid(&node.name, "has no children".into()));
-                }
-                per_node.push(refs);
-            }
-            resolved.push(per_node);
-        }
+        let resolved = resolve_children(&parsed, file, &level_names, &where_is)?;
         if let Some(cycle) = find_cycle(&level_names, &resolved) {
             return Err(invalid(
                 &cycle[0],
                 format!("cycle in supervision: {}", cycle.join(" -> ")),
             ));
         }
-        // Layering: children must be on the level right below.
-        for (li, per_node) in resolved.iter().enumerate() {
-            let level = li + 1;
-            for (ni, refs) in per_node.iter().enumerate() {
-                for &(cl, ci) in refs {
-                    if cl != level - 1 {
-                        return Err(invalid(
-                            &level_names[level][ni],
-                            format!(
-                                "child `{}` is on level {cl}, but children must be on level {} (the level right below)",
-                                level_names[cl][ci],
-                                level - 1
-                            ),
-                        ));
-                    }
-                }
-            }
-        }
+        check_layering(&resolved, file, &level_names)?;
         let mut levels = vec![HierarchyLevel {
             name: "workers".into(),
             node_names: worker_names.to_vec(),
@@ -617,6 +562,92 @@ fn find_cycle(
         }
     }
     None
+}
+
+/// A hierarchy-file error at `node`.
+fn invalid_at(file: &str, node: &str, message: String) -> HierarchyError {
+    HierarchyError::Invalid {
+        file: file.to_string(),
+        node: node.to_string(),
+        message,
+    }
+}
+
+/// Per level above the workers, per node, its children as (level, index).
+type ResolvedChildren = Vec<Vec<Vec<(usize, usize)>>>;
+
+/// Each node's children as (level, index) pairs. A reference to the same
+/// or a higher level is kept for [`find_cycle`] and the layering check to
+/// name (a cycle when it closes one, a level skip otherwise).
+fn resolve_children(
+    parsed: &FileHierarchy,
+    file: &str,
+    level_names: &[Vec<String>],
+    where_is: &HashMap<&str, (usize, usize)>,
+) -> Result<ResolvedChildren, HierarchyError> {
+    let invalid = |node: &str, message: String| invalid_at(file, node, message);
+    let mut resolved: ResolvedChildren = Vec::new();
+    for (li, fl) in parsed.levels.iter().enumerate() {
+        let level = li + 1;
+        let mut per_node = Vec::new();
+        for node in &fl.nodes {
+            let refs: Vec<(usize, usize)> = match &node.children {
+                Children::All(s) if s == "all" => (0..level_names[level - 1].len())
+                    .map(|i| (level - 1, i))
+                    .collect(),
+                Children::All(s) => {
+                    return Err(invalid(
+                        &node.name,
+                        format!("children = \"{s}\": expected a list or \"all\""),
+                    ))
+                }
+                Children::List(list) => {
+                    let mut out = Vec::new();
+                    for r in list {
+                        out.push(
+                            resolve(r, level - 1, level_names, where_is)
+                                .map_err(|m| invalid(&node.name, format!("child `{r}`: {m}")))?,
+                        );
+                    }
+                    out
+                }
+            };
+            if refs.is_empty() {
+                return Err(invalid(&node.name, "has no children".into()));
+            }
+            per_node.push(refs);
+        }
+        resolved.push(per_node);
+    }
+    Ok(resolved)
+}
+
+/// Children must be on the level right below their supervisor.
+fn check_layering(
+    resolved: &ResolvedChildren,
+    file: &str,
+    level_names: &[Vec<String>],
+) -> Result<(), HierarchyError> {
+    let invalid = |node: &str, message: String| invalid_at(file, node, message);
+    // Layering: children must be on the level right below.
+    for (li, per_node) in resolved.iter().enumerate() {
+        let level = li + 1;
+        for (ni, refs) in per_node.iter().enumerate() {
+            for &(cl, ci) in refs {
+                if cl != level - 1 {
+                    return Err(invalid(
+                        &level_names[level][ni],
+                        format!(
+                            "child `{}` is on level {cl}, but children must be on level {} (the level right below)",
+                            level_names[cl][ci],
+                            level - 1
+                        ),
+                    ));
+                }
+            }
+        }
+    }
+    Ok(())
 }
 
 #[cfg(test)]

@@ -245,116 +245,35 @@ impl Policy {
         hierarchy: Option<Hierarchy>,
     ) -> Result<Self, PolicyError> {
         let n = env.num_nodes();
-        let names = &env.graph.node_names;
-        let bad = |field: &str, message: String| PolicyError::Config {
-            field: format!("model.{field}"),
-            message,
-        };
         if config.hidden == 0 {
-            return Err(bad("hidden", "must be at least 1".into()));
+            return Err(config_err("hidden", "must be at least 1".into()));
         }
         if config.representation == 0 {
-            return Err(bad("representation", "must be at least 1".into()));
+            return Err(config_err("representation", "must be at least 1".into()));
         }
-        let mut hierarchy = if config.kind.is_feudal() {
-            let h = hierarchy.ok_or_else(|| {
-                bad(
-                    "kind",
-                    format!("{:?} needs a hierarchy (set `hierarchy`)", config.kind),
-                )
-            })?;
-            if h.num_levels() < 2 {
-                return Err(bad(
-                    "kind",
-                    "a feudal model needs at least two levels (workers and a manager)".into(),
-                ));
-            }
-            if h.levels[0].len() != n {
-                return Err(bad(
-                    "kind",
-                    format!(
-                        "the hierarchy has {} workers but the environment has {n} nodes",
-                        h.levels[0].len()
-                    ),
-                ));
-            }
-            h.with_worker_edges(&env.graph.edges)?
-        } else {
-            Hierarchy::flat(names, &env.graph.edges)
-        };
-        if let (true, Some(p)) = (config.kind.is_feudal(), &config.goal_periods) {
-            hierarchy.set_goal_periods(p)?;
-        }
+        let hierarchy = hierarchy_for(config, env, hierarchy)?;
         let rounds = match config.kind {
             ModelKind::Fgnn | ModelKind::Gnn => config.rounds,
             _ => 0,
         };
         let levels = hierarchy.num_levels();
         if levels > MAX_LEVELS {
-            return Err(bad(
+            return Err(config_err(
                 "kind",
                 format!("{levels} hierarchy levels; at most {MAX_LEVELS} are supported"),
             ));
         }
         let top = levels - 1;
-        let rep = config.representation;
-        let hid = config.hidden;
-        let outputs = env.action_space.policy_outputs();
         let upper = config
             .upper_goal_dim
             .unwrap_or(match config.goal_activation {
                 GoalActivation::Softmax => env.state_dim,
-                GoalActivation::Tanh => rep,
+                GoalActivation::Tanh => config.representation,
             });
         let goal_dims: Vec<usize> = (0..top)
             .map(|l| if l == 0 { env.state_dim } else { upper })
             .collect();
-        let mut layouts = Vec::with_capacity(levels);
-        match config.kind {
-            ModelKind::Ds => {
-                let mut b = LayoutBuilder::default();
-                let encoder = Some(b.linear(env.obs_dim, hid, false));
-                let ds_out = Some(b.linear(hid, outputs, true));
-                layouts.push(LevelLayout {
-                    encoder,
-                    ds_out,
-                    len: b.len(),
-                    ..Default::default()
-                });
-            }
-            ModelKind::Mlp => {
-                let mut b = LayoutBuilder::default();
-                let flat_mlp = Some(b.mlp(n * env.obs_dim, hid, n * outputs));
-                layouts.push(LevelLayout {
-                    flat_mlp,
-                    len: b.len(),
-                    ..Default::default()
-                });
-            }
-            _ => {
-                for l in 0..levels {
-                    let mut b = LayoutBuilder::default();
-                    let mut lay = LevelLayout::default();
-                    if l == 0 {
-                        lay.encoder = Some(b.linear(env.obs_dim, rep, false));
-                    } else {
-                        lay.rho = Some(b.mlp(rep, hid, rep));
-                    }
-                    if (l < top || top == 0) && rounds > 0 {
-                        lay.phi = Some(b.mlp(2 * rep, hid, rep));
-                    }
-                    if l == 0 {
-                        let g = if top > 0 { goal_dims[0] } else { 0 };
-                        lay.mu = Some(b.mlp(g + rep, hid, outputs));
-                    } else {
-                        let s_dim = if l == top { rep } else { goal_dims[l] };
-                        lay.psi = Some(b.mlp(s_dim + 2 * rep, hid, goal_dims[l - 1]));
-                    }
-                    lay.len = b.len();
-                    layouts.push(lay);
-                }
-            }
-        }
+        let layouts = layouts_for(config, env, levels, rounds, &goal_dims);
         let adjacency = hierarchy
             .levels
             .iter()
@@ -949,6 +868,118 @@ impl Policy {
             }
         }
     }
+}
+
+/// A config error naming its `model.` field.
+fn config_err(field: &str, message: String) -> PolicyError {
+    PolicyError::Config {
+        field: format!("model.{field}"),
+        message,
+    }
+}
+
+/// The hierarchy a model runs on: the given one, checked against the
+/// environment and with the worker edges and goal periods set, for a feudal
+/// model; one flat level of the agent graph otherwise.
+fn hierarchy_for(
+    config: &ModelConfig,
+    env: &EnvSpec,
+    hierarchy: Option<Hierarchy>,
+) -> Result<Hierarchy, PolicyError> {
+    let n = env.num_nodes();
+    let names = &env.graph.node_names;
+    let mut hierarchy = if config.kind.is_feudal() {
+        let h = hierarchy.ok_or_else(|| {
+            config_err(
+                "kind",
+                format!("{:?} needs a hierarchy (set `hierarchy`)", config.kind),
+            )
+        })?;
+        if h.num_levels() < 2 {
+            return Err(config_err(
+                "kind",
+                "a feudal model needs at least two levels (workers and a manager)".into(),
+            ));
+        }
+        if h.levels[0].len() != n {
+            return Err(config_err(
+                "kind",
+                format!(
+                    "the hierarchy has {} workers but the environment has {n} nodes",
+                    h.levels[0].len()
+                ),
+            ));
+        }
+        h.with_worker_edges(&env.graph.edges)?
+    } else {
+        Hierarchy::flat(names, &env.graph.edges)
+    };
+    if let (true, Some(p)) = (config.kind.is_feudal(), &config.goal_periods) {
+        hierarchy.set_goal_periods(p)?;
+    }
+    Ok(hierarchy)
+}
+
+/// Where each function's parameters sit in each level's vector.
+fn layouts_for(
+    config: &ModelConfig,
+    env: &EnvSpec,
+    levels: usize,
+    rounds: usize,
+    goal_dims: &[usize],
+) -> Vec<LevelLayout> {
+    let n = env.num_nodes();
+    let top = levels - 1;
+    let rep = config.representation;
+    let hid = config.hidden;
+    let outputs = env.action_space.policy_outputs();
+    let mut layouts = Vec::with_capacity(levels);
+    match config.kind {
+        ModelKind::Ds => {
+            let mut b = LayoutBuilder::default();
+            let encoder = Some(b.linear(env.obs_dim, hid, false));
+            let ds_out = Some(b.linear(hid, outputs, true));
+            layouts.push(LevelLayout {
+                encoder,
+                ds_out,
+                len: b.len(),
+                ..Default::default()
+            });
+        }
+        ModelKind::Mlp => {
+            let mut b = LayoutBuilder::default();
+            let flat_mlp = Some(b.mlp(n * env.obs_dim, hid, n * outputs));
+            layouts.push(LevelLayout {
+                flat_mlp,
+                len: b.len(),
+                ..Default::default()
+            });
+        }
+        _ => {
+            for l in 0..levels {
+                let mut b = LayoutBuilder::default();
+                let mut lay = LevelLayout::default();
+                if l == 0 {
+                    lay.encoder = Some(b.linear(env.obs_dim, rep, false));
+                } else {
+                    lay.rho = Some(b.mlp(rep, hid, rep));
+                }
+                if (l < top || top == 0) && rounds > 0 {
+                    lay.phi = Some(b.mlp(2 * rep, hid, rep));
+                }
+                if l == 0 {
+                    let g = if top > 0 { goal_dims[0] } else { 0 };
+                    lay.mu = Some(b.mlp(g + rep, hid, outputs));
+                } else {
+                    let s_dim = if l == top { rep } else { goal_dims[l] };
+                    lay.psi = Some(b.mlp(s_dim + 2 * rep, hid, goal_dims[l - 1]));
+                }
+                lay.len = b.len();
+                layouts.push(lay);
+            }
+        }
+    }
+    layouts
 }
 
 #[cfg(test)]

@@ -22,7 +22,7 @@
 
 use std::fs::File;
 use std::path::Path;
-use std::process::{Child, Command, Stdio};
+use std::process::{Child, Command, ExitStatus, Stdio};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
@@ -136,46 +136,8 @@ pub fn chaos_suite(opts: &ClusteringBench, log: &mut BenchLog) -> anyhow::Result
     )?;
     let sim_err = tmp.path().join("chaos-sim.err");
     let mut bad_sim = chaos_sim(opts.config, &id, false, &sim_err)?;
-    let mut rng = rand::rngs::StdRng::seed_from_u64(0xc4a05);
-    let kinds = [
-        "sigkill.sim",
-        "sigkill.policy",
-        "sigkill.trainer",
-        "sigstop.sim",
-        "sigstop.policy",
-    ];
-    let mut injected = [0usize; 5];
     let t0 = Instant::now();
-    let mut died_early = None;
-    while t0.elapsed().as_secs_f64() < seconds {
-        std::thread::sleep(Duration::from_millis(rng.random_range(1000..4000)));
-        if let Some(st) = run.try_wait()? {
-            died_early = Some(st);
-            break;
-        }
-        let k = rng.random_range(0..kinds.len());
-        let sim = rng.random_range(0..2usize).to_string();
-        let pid = match k {
-            0 | 3 => pid_of(run.id(), &["sim", "--index", &sim, "--managed"]),
-            1 | 4 => pid_of(run.id(), &["policy"]),
-            _ => pid_of(run.id(), &["trainer"]),
-        };
-        let Some(pid) = pid else {
-            continue; // between a death and its restart
-        };
-        let ok = match k {
-            0..=2 => signal(pid, libc::SIGKILL),
-            3 => signal(pid, libc::SIGSTOP),
-            _ => {
-                let stopped = signal(pid, libc::SIGSTOP);
-                std::thread::sleep(Duration::from_secs(2));
-                stopped && signal(pid, libc::SIGCONT)
-            }
-        };
-        if ok {
-            injected[k] += 1;
-        }
-    }
+    let (kinds, injected, died_early) = inject_faults(&mut run, seconds)?;
     let survived = died_early.is_none();
     if survived {
         // The launcher this bench started: stop it as Ctrl-C does.
@@ -195,32 +157,8 @@ pub fn chaos_suite(opts: &ClusteringBench, log: &mut BenchLog) -> anyhow::Result
     }
 
     // The same run, undisturbed, for as many generations.
-    let calm = tmp.path().join("calm");
-    let calm_id = format!("chaos-calm-{}", std::process::id());
-    let mut run = launch(
-        opts.config,
-        &chaos_sets(generations),
-        &calm,
-        &calm_id,
-        &tmp.path().join("calm.err"),
-    )?;
-    let mut good_sim = chaos_sim(
-        opts.config,
-        &calm_id,
-        true,
-        &tmp.path().join("calm-sim.err"),
-    )?;
-    let t1 = Instant::now();
-    let cst = run.wait()?;
-    let calm_wall = t1.elapsed().as_secs_f64();
-    good_sim.wait().ok();
-    if !cst.success() {
-        bail!(
-            "the undisturbed run failed ({cst}):\n{}",
-            std::fs::read_to_string(tmp.path().join("calm.err")).unwrap_or_default()
-        );
-    }
-    let same = metrics_rows(&calm) == rows;
+    let (calm_rows, calm_wall) = calm_run(opts, generations, tmp.path())?;
+    let same = calm_rows == rows;
 
     let err = tmp.path().join("soaked.err");
     // What happened, from the run's events (not from message text).
@@ -297,6 +235,88 @@ pub fn chaos_suite(opts: &ClusteringBench, log: &mut BenchLog) -> anyhow::Result
         );
     }
     Ok(())
+}
+
+/// The five kinds of fault the soak injects, in the order of their counts.
+const FAULT_KINDS: [&str; 5] = [
+    "sigkill.sim",
+    "sigkill.policy",
+    "sigkill.trainer",
+    "sigstop.sim",
+    "sigstop.policy",
+];
+
+/// Faults every 1-4 s for `seconds` (a fixed random schedule): the counts
+/// injected per kind, and the launcher's status if the run ended early.
+fn inject_faults(
+    run: &mut Child,
+    seconds: f64,
+) -> anyhow::Result<([&'static str; 5], [usize; 5], Option<ExitStatus>)> {
+    let mut rng = rand::rngs::StdRng::seed_from_u64(0xc4a05);
+    let kinds = FAULT_KINDS;
+    let t0 = Instant::now();
+    let mut injected = [0usize; 5];
+    let mut died_early = None;
+    while t0.elapsed().as_secs_f64() < seconds {
+        std::thread::sleep(Duration::from_millis(rng.random_range(1000..4000)));
+        if let Some(st) = run.try_wait()? {
+            died_early = Some(st);
+            break;
+        }
+        let k = rng.random_range(0..kinds.len());
+        let sim = rng.random_range(0..2usize).to_string();
+        let pid = match k {
+            0 | 3 => pid_of(run.id(), &["sim", "--index", &sim, "--managed"]),
+            1 | 4 => pid_of(run.id(), &["policy"]),
+            _ => pid_of(run.id(), &["trainer"]),
+        };
+        let Some(pid) = pid else {
+            continue; // between a death and its restart
+        };
+        let ok = match k {
+            0..=2 => signal(pid, libc::SIGKILL),
+            3 => signal(pid, libc::SIGSTOP),
+            _ => {
+                let stopped = signal(pid, libc::SIGSTOP);
+                std::thread::sleep(Duration::from_secs(2));
+                stopped && signal(pid, libc::SIGCONT)
+            }
+        };
+        if ok {
+            injected[k] += 1;
+        }
+    }
+    Ok((kinds, injected, died_early))
+}
+
+/// The soaked run's config undisturbed for `generations`: its metrics rows
+/// (time columns aside) and its wall time.
+fn calm_run(
+    opts: &ClusteringBench,
+    generations: u64,
+    tmp: &Path,
+) -> anyhow::Result<(Vec<String>, f64)> {
+    let calm = tmp.join("calm");
+    let calm_id = format!("chaos-calm-{}", std::process::id());
+    let mut run = launch(
+        opts.config,
+        &chaos_sets(generations),
+        &calm,
+        &calm_id,
+        &tmp.join("calm.err"),
+    )?;
+    let mut good_sim = chaos_sim(opts.config, &calm_id, true, &tmp.join("calm-sim.err"))?;
+    let t1 = Instant::now();
+    let cst = run.wait()?;
+    let calm_wall = t1.elapsed().as_secs_f64();
+    good_sim.wait().ok();
+    if !cst.success() {
+        bail!(
+            "the undisturbed run failed ({cst}):\n{}",
+            std::fs::read_to_string(tmp.join("calm.err")).unwrap_or_default()
+        );
+    }
+    Ok((metrics_rows(&calm), calm_wall))
 }
 
 /// An environment that sends a bad value (NaN or an infinity, as the reward

@@ -28,6 +28,7 @@ use anyhow::{bail, Context};
 
 use super::runtime::{fgrl_command, metrics_column};
 use super::suite::{BenchLog, ClusteringBench};
+use crate::logging::{read_events, LoggedEvent};
 use crate::metrics::median;
 use crate::metrics::without_timing;
 
@@ -49,17 +50,22 @@ impl Watched {
         std::fs::read_to_string(&self.err).unwrap_or_default()
     }
 
-    /// Polls stderr (every 2 ms) until `done` holds for the lines after byte
-    /// `from`; the elapsed time since `t0`.
+    /// The run's events so far (`launch.log`).
+    fn events(&self) -> Vec<LoggedEvent> {
+        read_events(&self.dir.join(crate::launch::LAUNCH_LOG))
+    }
+
+    /// Polls the run's events (every 2 ms) until `done` holds for those
+    /// after the first `from`; the elapsed time since `t0`.
     fn wait_for(
         &mut self,
         from: usize,
         t0: Instant,
-        done: impl Fn(&str) -> bool,
+        done: impl Fn(&[LoggedEvent]) -> bool,
     ) -> anyhow::Result<Option<f64>> {
         loop {
-            let t = self.text();
-            if done(t.get(from..).unwrap_or("")) {
+            let ev = self.events();
+            if done(ev.get(from..).unwrap_or(&[])) {
                 return Ok(Some(t0.elapsed().as_secs_f64() * 1e3));
             }
             if self.child.try_wait()?.is_some() || t0.elapsed() > Duration::from_secs(60) {
@@ -94,6 +100,14 @@ impl Watched {
         crate::signal::kill(pid, libc::SIGKILL).with_context(|| format!("kill {pid}"))?;
         Ok(())
     }
+}
+
+/// Simulators among `events` that joined the policy (at `seat`, or any).
+fn joined(events: &[LoggedEvent], seat: Option<u64>) -> usize {
+    events
+        .iter()
+        .filter(|e| e.kind() == Some("joined") && seat.is_none_or(|s| e.u64("seat") == Some(s)))
+        .count()
 }
 
 fn launch(config: &Path, sets: &[String], dir: &Path, err: &Path) -> anyhow::Result<Watched> {
@@ -164,7 +178,7 @@ pub fn faults_suite(opts: &ClusteringBench, log: &mut BenchLog) -> anyhow::Resul
         &tmp.path().join("faulty.err"),
     )?;
     let t_start = Instant::now();
-    w.wait_for(0, t_start, |t| t.matches("joined as seat").count() >= 2)?
+    w.wait_for(0, t_start, |e| joined(e, None) >= 2)?
         .context("the simulators never joined")?;
     let (mut detect, mut recover, mut policy_recover) = (vec![], vec![], vec![]);
     for k in 0..kills {
@@ -172,21 +186,22 @@ pub fn faults_suite(opts: &ClusteringBench, log: &mut BenchLog) -> anyhow::Resul
         if w.child.try_wait()?.is_some() {
             break;
         }
-        let from = w.text().len();
+        let from = w.events().len();
         let t0 = Instant::now();
         if k < SIM_KILLS {
             let i = (k % 2).to_string();
             w.kill(&["sim", "--index", &i, "--managed"])?;
-            let seat = format!("joined as seat {i}");
-            if let Some(ms) = w.wait_for(from, t0, |t| t.contains("lost simulator"))? {
+            let seat = k as u64 % 2;
+            let lost = |e: &[LoggedEvent]| e.iter().any(|e| e.kind() == Some("lost_simulator"));
+            if let Some(ms) = w.wait_for(from, t0, lost)? {
                 detect.push(ms);
             }
-            if let Some(ms) = w.wait_for(from, t0, |t| t.contains(&seat))? {
+            if let Some(ms) = w.wait_for(from, t0, |e| joined(e, Some(seat)) >= 1)? {
                 recover.push(ms);
             }
         } else {
             w.kill(&["policy"])?;
-            if let Some(ms) = w.wait_for(from, t0, |t| t.matches("joined as seat").count() >= 2)? {
+            if let Some(ms) = w.wait_for(from, t0, |e| joined(e, None) >= 2)? {
                 policy_recover.push(ms);
             }
         }
