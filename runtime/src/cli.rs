@@ -2,6 +2,7 @@
 //! `fgrl trainer` (the subcommands are declared in `main.rs` with these
 //! argument structs).
 
+use std::ffi::OsString;
 use std::path::PathBuf;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
@@ -45,7 +46,7 @@ pub struct LaunchArgs {
 }
 
 /// What `fgrl sim` and `fgrl policy` share: which run, which config.
-#[derive(clap::Args, Debug)]
+#[derive(clap::Args, Debug, Clone, PartialEq)]
 pub struct RoleRun {
     /// Run id (the same for every process of a run).
     #[arg(long)]
@@ -62,7 +63,7 @@ pub struct RoleRun {
 }
 
 /// `fgrl sim`.
-#[derive(clap::Args, Debug)]
+#[derive(clap::Args, Debug, Clone, PartialEq)]
 pub struct SimArgs {
     /// The run.
     #[command(flatten)]
@@ -79,7 +80,7 @@ pub struct SimArgs {
 }
 
 /// `fgrl policy`.
-#[derive(clap::Args, Debug)]
+#[derive(clap::Args, Debug, Clone, PartialEq)]
 pub struct PolicyArgs {
     /// The run.
     #[command(flatten)]
@@ -87,7 +88,7 @@ pub struct PolicyArgs {
 }
 
 /// `fgrl trainer`.
-#[derive(clap::Args, Debug)]
+#[derive(clap::Args, Debug, Clone, PartialEq)]
 pub struct TrainerArgs {
     /// Run id.
     #[arg(long)]
@@ -110,6 +111,79 @@ pub struct TrainerArgs {
     /// No progress bar.
     #[arg(long)]
     pub quiet: bool,
+}
+
+// The argv of a role process, built from the same types its command line
+// is parsed into (`fgrl launch` starts its children with these), so a flag
+// is named in one place; `child_argv_parses_back` checks the round trip.
+
+fn flag(out: &mut Vec<OsString>, name: &str, value: impl Into<OsString>) {
+    out.push(format!("--{name}").into());
+    out.push(value.into());
+}
+
+impl RoleRun {
+    fn push_args(&self, out: &mut Vec<OsString>) {
+        flag(out, "run-id", &self.run_id);
+        flag(out, "config", &self.config);
+        for s in &self.set {
+            flag(out, "set", s);
+        }
+        if let Some(d) = &self.profile_dir {
+            flag(out, "profile-dir", d);
+        }
+    }
+}
+
+impl SimArgs {
+    /// The arguments after `fgrl sim`.
+    pub fn to_args(&self) -> Vec<OsString> {
+        let mut out = Vec::new();
+        self.run.push_args(&mut out);
+        if let Some(i) = self.index {
+            flag(&mut out, "index", i.to_string());
+        }
+        if self.managed {
+            out.push("--managed".into());
+        }
+        out
+    }
+}
+
+impl PolicyArgs {
+    /// The arguments after `fgrl policy`.
+    pub fn to_args(&self) -> Vec<OsString> {
+        let mut out = Vec::new();
+        self.run.push_args(&mut out);
+        out
+    }
+}
+
+impl TrainerArgs {
+    /// The arguments after `fgrl trainer`.
+    pub fn to_args(&self) -> Vec<OsString> {
+        let mut out = Vec::new();
+        flag(&mut out, "run-id", &self.run_id);
+        if let Some(c) = &self.config {
+            flag(&mut out, "config", c);
+        }
+        for s in &self.set {
+            flag(&mut out, "set", s);
+        }
+        if let Some(o) = &self.out {
+            flag(&mut out, "out", o);
+        }
+        if let Some(r) = &self.resume {
+            flag(&mut out, "resume", r);
+        }
+        if let Some(g) = self.generations {
+            flag(&mut out, "generations", g.to_string());
+        }
+        if self.quiet {
+            out.push("--quiet".into());
+        }
+        out
+    }
 }
 
 fn stopped(e: &crate::roles::RoleError) -> bool {
@@ -269,5 +343,74 @@ pub fn launch_cmd(a: LaunchArgs) -> Result<i32> {
     } else {
         eprintln!("fgrl launch: interrupted; continue with `fgrl launch --resume {dir}`");
         Ok(exit::INTERRUPTED)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use clap::Parser;
+
+    #[derive(Parser, Debug)]
+    struct Fgrl {
+        #[command(subcommand)]
+        role: Role,
+    }
+
+    #[derive(clap::Subcommand, Debug)]
+    enum Role {
+        Sim(SimArgs),
+        Policy(PolicyArgs),
+        Trainer(TrainerArgs),
+    }
+
+    fn parse(role: &str, args: Vec<OsString>) -> Role {
+        let argv = [OsString::from("fgrl"), role.into()]
+            .into_iter()
+            .chain(args);
+        Fgrl::try_parse_from(argv).expect("the argv parses").role
+    }
+
+    #[test]
+    fn child_argv_parses_back() {
+        let run = RoleRun {
+            run_id: "r-1".into(),
+            config: "configs/launch/walker-fgnn.toml".into(),
+            set: vec!["run.seed=3".into(), "processes.sim.count=2".into()],
+            profile_dir: Some("runs/x/profile".into()),
+        };
+        let sim = SimArgs {
+            run: run.clone(),
+            index: Some(1),
+            managed: true,
+        };
+        assert!(matches!(parse("sim", sim.to_args()), Role::Sim(a) if a == sim));
+        let policy = PolicyArgs {
+            run: RoleRun {
+                profile_dir: None,
+                ..run.clone()
+            },
+        };
+        assert!(matches!(parse("policy", policy.to_args()), Role::Policy(a) if a == policy));
+        let fresh = TrainerArgs {
+            run_id: "r-1".into(),
+            config: Some("c.toml".into()),
+            set: vec!["run.generations=3".into()],
+            out: Some("runs/x".into()),
+            resume: None,
+            generations: None,
+            quiet: true,
+        };
+        assert!(matches!(parse("trainer", fresh.to_args()), Role::Trainer(a) if a == fresh));
+        let resumed = TrainerArgs {
+            config: None,
+            set: vec![],
+            out: None,
+            resume: Some("runs/x".into()),
+            generations: Some(9),
+            quiet: false,
+            ..fresh
+        };
+        assert!(matches!(parse("trainer", resumed.to_args()), Role::Trainer(a) if a == resumed));
     }
 }

@@ -134,29 +134,47 @@ impl LaunchPlan {
     /// The command line of a child; `restart`: a trainer started again
     /// after it died continues from the run's checkpoint.
     fn child(&self, exe: &Path, role: &str, restart: bool) -> Command {
+        self.child_with(exe, role, restart, None)
+    }
+
+    /// An fgrl role process: its argv from the role's own argument types
+    /// ([`crate::cli`]), so flags are named once.
+    fn child_with(&self, exe: &Path, role: &str, restart: bool, sim: Option<usize>) -> Command {
+        use crate::cli::{PolicyArgs, RoleRun, SimArgs, TrainerArgs};
+        let run = || RoleRun {
+            run_id: self.run_id.clone(),
+            config: self.config_path.clone(),
+            set: self.overrides.clone(),
+            profile_dir: Some(self.run_dir.join(fgrl_ipc::profiler::DIR)),
+        };
+        let args = match role {
+            "trainer" => {
+                let resume = self.resume || restart;
+                TrainerArgs {
+                    run_id: self.run_id.clone(),
+                    config: (!resume).then(|| self.config_path.clone()),
+                    set: if resume {
+                        vec![]
+                    } else {
+                        self.overrides.clone()
+                    },
+                    out: (!resume).then(|| self.run_dir.clone()),
+                    resume: resume.then(|| self.run_dir.clone()),
+                    generations: if resume { self.generations } else { None },
+                    quiet: self.quiet,
+                }
+                .to_args()
+            }
+            "policy" => PolicyArgs { run: run() }.to_args(),
+            _ => SimArgs {
+                run: run(),
+                index: sim,
+                managed: sim.is_some(),
+            }
+            .to_args(),
+        };
         let mut c = Command::new(exe);
-        c.arg(role).arg("--run-id").arg(&self.run_id);
-        if role == "trainer" && (self.resume || restart) {
-            c.arg("--resume").arg(&self.run_dir);
-            if let Some(g) = self.generations {
-                c.arg("--generations").arg(g.to_string());
-            }
-        } else {
-            c.arg("--config").arg(&self.config_path);
-            for o in &self.overrides {
-                c.arg("--set").arg(o);
-            }
-            if role == "trainer" {
-                c.arg("--out").arg(&self.run_dir);
-            }
-        }
-        if role != "trainer" {
-            c.arg("--profile-dir")
-                .arg(self.run_dir.join(fgrl_ipc::profiler::DIR));
-        }
-        if role == "trainer" && self.quiet {
-            c.arg("--quiet");
-        }
+        c.arg(role).args(args);
         c.env(crate::logging::EVENTS_ENV, self.run_dir.join(LAUNCH_LOG));
         die_with_parent(&mut c);
         c
@@ -303,11 +321,7 @@ impl LaunchPlan {
         match role {
             Role::Trainer => self.child(exe, "trainer", restart),
             Role::Policy => self.child(exe, "policy", restart),
-            Role::Sim(i) => {
-                let mut c = self.child(exe, "sim", restart);
-                c.arg("--index").arg(i.to_string()).arg("--managed");
-                c
-            }
+            Role::Sim(i) => self.child_with(exe, "sim", restart, Some(i)),
             Role::External(i) => {
                 let words = self
                     .graph
