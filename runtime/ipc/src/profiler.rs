@@ -194,6 +194,19 @@ impl Profiler {
         }
     }
 
+    /// Moves `other`'s counts into these (a policy lane's into its
+    /// process's, before a write): `other` is empty afterwards. Trace events
+    /// beyond the window's room are dropped, as [`Profiler::record`] does.
+    pub fn absorb(&mut self, other: &mut Profiler) {
+        for (h, o) in self.hists.iter_mut().zip(other.hists.iter_mut()) {
+            // Same bounds, so adding cannot fail.
+            let _ = h.add(&*o);
+            o.reset();
+        }
+        let room = WINDOW_EVENTS.saturating_sub(self.events.len());
+        self.events.extend(other.events.drain(..).take(room));
+    }
+
     /// Counts a duration that is not one interval of time (no trace event).
     pub fn record_duration(&mut self, hop: Hop, dur_ns: u64) {
         self.hists[hop as usize].saturating_record(dur_ns);

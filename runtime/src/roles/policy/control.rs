@@ -207,7 +207,7 @@ fn params(ctx: &PolicyCtx<'_>, ports: &Ports<'_>) -> Result<bool, RoleError> {
             Params::Duplicate => continue,
             Params::Accepted { replaced } => {
                 if h.phase == Phase::Train as u32 && h.generation.is_multiple_of(every) {
-                    ctx.prof.lock().unwrap_or_else(|e| e.into_inner()).write();
+                    ctx.prof.write();
                 }
                 if let Some(old) = replaced {
                     tracing::warn!(

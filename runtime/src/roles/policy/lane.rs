@@ -186,7 +186,7 @@ pub(super) fn lane_loop(
         let mut finished_batch = false;
         for (li, link) in links.iter_mut().enumerate() {
             if ipc::woken(woken, li + 1) {
-                finished_batch |= serve_link(ctx, link)?;
+                finished_batch |= serve_link(ctx, lane, link)?;
             }
         }
         if finished_batch {
@@ -261,7 +261,7 @@ fn sync_links(
 /// Handles the observation batches waiting on `link`: computes the actions,
 /// records finished episodes, sends the next commands. True when the link
 /// was found broken or the batch is complete (the control thread acts).
-fn serve_link(ctx: &PolicyCtx<'_>, link: &mut LaneLink) -> Result<bool, RoleError> {
+fn serve_link(ctx: &PolicyCtx<'_>, lane: usize, link: &mut LaneLink) -> Result<bool, RoleError> {
     let (obs_len, act_len) = (ctx.obs_len, ctx.act_len);
     let nonce = link.nonce;
     let lost = |reason: String| {
@@ -300,7 +300,14 @@ fn serve_link(ctx: &PolicyCtx<'_>, link: &mut LaneLink) -> Result<bool, RoleErro
             }
         };
         let (generation, seat) = (header.generation, link.seat);
-        ctx.record(Hop::SimToPolicy, h.sim_sent_ns, recv_ns, seat, generation);
+        ctx.record_lane(
+            lane,
+            Hop::SimToPolicy,
+            h.sim_sent_ns,
+            recv_ns,
+            seat,
+            generation,
+        );
         let mut reports = h.slots;
         if let Err(e) = link.jobs.screen(&mut reports[..n]) {
             return lost(e);
@@ -355,7 +362,7 @@ fn serve_link(ctx: &PolicyCtx<'_>, link: &mut LaneLink) -> Result<bool, RoleErro
             ctx.now(),
         );
         let done_ns = now_ns();
-        ctx.record(Hop::PolicyCompute, recv_ns, done_ns, seat, generation);
+        ctx.record_lane(lane, Hop::PolicyCompute, recv_ns, done_ns, seat, generation);
         if done.continuing {
             link.step += 1;
             cmds.policy_done_ns = done_ns;

@@ -56,7 +56,7 @@ struct PolicyCtx<'a> {
     shared: &'a Mutex<Shared>,
     /// Signalled when a lane has opened a new link's ports (or failed to).
     opened: &'a Condvar,
-    prof: &'a Mutex<Profiler>,
+    prof: &'a Profiles,
     /// The origin of the scheduler's clock.
     clock: Instant,
 }
@@ -65,8 +65,18 @@ impl PolicyCtx<'_> {
     fn lock(&self) -> MutexGuard<'_, Shared> {
         self.shared.lock().unwrap_or_else(|e| e.into_inner())
     }
+    /// Records a hop of the control thread.
     fn record(&self, hop: Hop, start: u64, end: u64, tid: u32, generation: u64) {
         self.prof
+            .control
+            .lock()
+            .unwrap_or_else(|e| e.into_inner())
+            .record(hop, start, end, tid, generation);
+    }
+    /// Records a hop of lane `lane`, in the lane's own counters (its mutex
+    /// is contended only while the profile is written).
+    fn record_lane(&self, lane: usize, hop: Hop, start: u64, end: u64, tid: u32, generation: u64) {
+        self.prof.lanes[lane]
             .lock()
             .unwrap_or_else(|e| e.into_inner())
             .record(hop, start, end, tid, generation);
@@ -109,6 +119,35 @@ fn report_lost(l: &Lost) {
     }
 }
 
+/// The policy process's latency counters: the control thread's and one set
+/// per lane, so that lanes never wait for each other to record; merged into
+/// the process's one file when written.
+struct Profiles {
+    control: Mutex<Profiler>,
+    lanes: Vec<Mutex<Profiler>>,
+}
+
+impl Profiles {
+    fn new(profile_dir: Option<PathBuf>, lanes: usize) -> Self {
+        Profiles {
+            control: Mutex::new(Profiler::new("policy", 0, profile_dir)),
+            lanes: (0..lanes)
+                .map(|k| Mutex::new(Profiler::new("policy-lane", k, None)))
+                .collect(),
+        }
+    }
+
+    /// Writes the process's file: the lanes' counts moved into the control
+    /// thread's, then written.
+    fn write(&self) {
+        let mut all = self.control.lock().unwrap_or_else(|e| e.into_inner());
+        for lane in &self.lanes {
+            all.absorb(&mut lane.lock().unwrap_or_else(|e| e.into_inner()));
+        }
+        all.write();
+    }
+}
+
 /// Runs the policy process of the run until the trainer says the run is
 /// over; its latency counters go to `profile_dir` at checkpoints and when it stops.
 pub fn run_policy(
@@ -116,9 +155,10 @@ pub fn run_policy(
     config: &RunConfig,
     profile_dir: Option<PathBuf>,
 ) -> Result<(), RoleError> {
-    let prof = Mutex::new(Profiler::new("policy", 0, profile_dir));
+    let lanes = ProcessGraph::from_config(config).map_or(1, |g| g.policy_threads.max(1));
+    let prof = Profiles::new(profile_dir, lanes);
     let r = policy_process(run_id, config, &prof);
-    prof.lock().unwrap_or_else(|e| e.into_inner()).write();
+    prof.write();
     r
 }
 
@@ -147,11 +187,7 @@ fn rules(
     }
 }
 
-fn policy_process(
-    run_id: &str,
-    config: &RunConfig,
-    prof: &Mutex<Profiler>,
-) -> Result<(), RoleError> {
+fn policy_process(run_id: &str, config: &RunConfig, prof: &Profiles) -> Result<(), RoleError> {
     let graph = ProcessGraph::from_config(config)?;
     let (proto, policy) = build_parts(config)?;
     let levels = policy.num_levels();
