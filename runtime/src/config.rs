@@ -152,6 +152,10 @@ pub struct RunConfig {
     /// [`crate::processes::ProcessGraph::from_config`]; `fgrl train` ignores it).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub processes: Option<toml::Table>,
+    /// Worker hosts of `fgrl cluster` (read by [`crate::cluster::ClusterConfig`];
+    /// every other command ignores it).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub cluster: Option<toml::Table>,
 }
 
 fn no_hierarchy() -> HierarchyConfig {

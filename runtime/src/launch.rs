@@ -98,6 +98,18 @@ pub struct LaunchPlan {
     pub quiet: bool,
     /// The checked process graph.
     pub graph: ProcessGraph,
+    /// `fgrl host`: what runs in the trainer's seat instead of `fgrl
+    /// trainer` (the worker serving a remote trainer's batches).
+    pub host_worker: Option<WorkerCommand>,
+}
+
+/// The serving process of a worker host (`fgrl host`), in the trainer's seat.
+#[derive(Clone, Debug, Default)]
+pub struct WorkerCommand {
+    /// Arguments after `fgrl host-worker --run-id RUN --config CONFIG [--set ...]`.
+    pub args: Vec<String>,
+    /// Environment of the child (the token, kept off the command line).
+    pub env: Vec<(String, String)>,
 }
 
 impl LaunchPlan {
@@ -126,6 +138,7 @@ impl LaunchPlan {
                 generations: None,
                 quiet: false,
                 graph,
+                host_worker: None,
             },
             cfg,
         ))
@@ -135,6 +148,18 @@ impl LaunchPlan {
     /// after it died continues from the run's checkpoint.
     fn child(&self, exe: &Path, role: &str, restart: bool) -> Command {
         let mut c = Command::new(exe);
+        if let Some(w) = self.host_worker.as_ref().filter(|_| role == "trainer") {
+            c.arg("host-worker").arg("--run-id").arg(&self.run_id);
+            c.arg("--config").arg(&self.config_path);
+            for o in &self.overrides {
+                c.arg("--set").arg(o);
+            }
+            c.arg("--profile-dir")
+                .arg(self.run_dir.join(fgrl_ipc::profiler::DIR));
+            c.args(&w.args).envs(w.env.iter().map(|(k, v)| (k, v)));
+            die_with_parent(&mut c);
+            return c;
+        }
         c.arg(role).arg("--run-id").arg(&self.run_id);
         if role == "trainer" && (self.resume || restart) {
             c.arg("--resume").arg(&self.run_dir);

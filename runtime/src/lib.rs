@@ -9,7 +9,7 @@
 //! [`sensitivity`]), the
 //! benchmarks ([`bench`](mod@bench)), the role processes of the multi-process
 //! runtime ([`roles`]: simulator, policy, trainer), the supervisor
-//! ([`launch`]), its command line ([`cli`]), the latency report
+//! ([`launch`]), worker hosts over zenoh ([`cluster`]), its command line ([`cli`]), the latency report
 //! ([`profile`]) and the exit codes ([`exit`]). The wire protocol, the
 //! shared-memory data plane and the simulator side are the `fgrl-ipc` crate.
 //! The cargo feature `mujoco` (default) adds the modular MuJoCo environments
@@ -25,6 +25,7 @@
 pub mod analyse;
 pub mod bench;
 pub mod cli;
+pub mod cluster;
 pub mod config;
 pub mod exit;
 pub mod external;

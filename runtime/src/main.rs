@@ -131,6 +131,13 @@ enum Command {
     Policy(fgrl_runtime::cli::PolicyArgs),
     /// The trainer process of a launched run.
     Trainer(fgrl_runtime::cli::TrainerArgs),
+    /// Train with the episodes spread over worker hosts (`fgrl host`) joined over zenoh.
+    Cluster(fgrl_runtime::cluster::cli::ClusterArgs),
+    /// A worker host of a `fgrl cluster` run: its own policy and simulators.
+    Host(fgrl_runtime::cluster::cli::HostArgs),
+    /// The serving process of a worker host (started by `fgrl host`).
+    #[command(hide = true)]
+    HostWorker(fgrl_runtime::cluster::cli::HostWorkerArgs),
     /// Latency profile of a launched run: p50/p90/p99/max per hop and per
     /// process, and a Chrome trace (Perfetto) of a window of steps.
     Profile {
@@ -267,6 +274,9 @@ fn real_main() -> Result<()> {
         Command::Sim(a) => fgrl_runtime::cli::sim(a)?,
         Command::Policy(a) => fgrl_runtime::cli::policy(a)?,
         Command::Trainer(a) => fgrl_runtime::cli::trainer(a)?,
+        Command::Cluster(a) => fgrl_runtime::cluster::cli::cluster_cmd(a)?,
+        Command::Host(a) => fgrl_runtime::cluster::cli::host_cmd(a)?,
+        Command::HostWorker(a) => fgrl_runtime::cluster::cli::host_worker_cmd(a)?,
         Command::BenchPeer { run_id } => {
             fgrl_runtime::bench::runtime::peer(&run_id)?;
             exit::OK
@@ -290,6 +300,9 @@ fn run_command(command: Command) -> Result<()> {
         | Command::Sim(_)
         | Command::Policy(_)
         | Command::Trainer(_)
+        | Command::Cluster(_)
+        | Command::Host(_)
+        | Command::HostWorker(_)
         | Command::BenchPeer { .. }
         | Command::BenchChaosSim { .. } => {
             unreachable!("handled in real_main")

@@ -312,6 +312,11 @@ pub trait EpisodeRunner {
     }
     /// The run is over (finished, interrupted or failed): release the workers.
     fn finish(&mut self) {}
+    /// Called before every batch with the trainer as it stands (its pending
+    /// candidates are the training batch's): a runner on other machines
+    /// takes the generation's [`PopulationTrainer::sampling_recipe`] from
+    /// it instead of shipping every candidate. The default ignores it.
+    fn asked(&mut self, _trainer: &PopulationTrainer) {}
 }
 
 /// Builds the environment prototype and the policy for a config.
@@ -740,7 +745,10 @@ impl Experiment {
     /// Runs one batch: through the runner, or on the pool.
     fn run_one(&mut self, batch: &EpisodeBatch) -> Result<Vec<EpisodeResult>, TrainError> {
         let results = match self.runner.as_mut() {
-            Some(r) => r.run(batch)?,
+            Some(r) => {
+                r.asked(&self.trainer);
+                r.run(batch)?
+            }
             None => self.run_in_pool(&[batch]).remove(0),
         };
         check_finite(batch, &results)?;
@@ -754,7 +762,10 @@ impl Experiment {
         train: &EpisodeBatch,
     ) -> Result<(Vec<EpisodeResult>, Vec<EpisodeResult>), TrainError> {
         let (e, t) = match self.runner.as_mut() {
-            Some(r) => r.run_with_eval(eval, train)?,
+            Some(r) => {
+                r.asked(&self.trainer);
+                r.run_with_eval(eval, train)?
+            }
             None => {
                 let mut both = self.run_in_pool(&[eval, train]);
                 let train = both.pop().expect("two batches");

@@ -11,9 +11,11 @@
 pub mod checkpoint;
 pub mod cmaes;
 pub mod population;
+pub mod recipe;
 
 pub use checkpoint::{BestParams, Checkpoint, Checkpointer, FileCheckpointer, RunProgress};
 pub use population::{
     Covariance, Generation, InitialMean, OptimizationMode, OptimizerConfig, PopulationTrainer,
     TrainerError, TrainerState,
 };
+pub use recipe::SamplingRecipe;

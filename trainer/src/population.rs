@@ -10,6 +10,7 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
+use crate::recipe::SamplingRecipe;
 use crate::cmaes::{CmaConfig, CmaError, CmaEs, CmaState, CovarianceModel};
 
 /// How the hierarchy's parameters are split between optimisers.
@@ -328,6 +329,23 @@ impl PopulationTrainer {
         }
     }
 
+    /// The distribution the pending candidates of [`ask`](Self::ask) were
+    /// drawn from, to rebuild them elsewhere ([`SamplingRecipe`]); `None`
+    /// before `ask`, with full covariance, or for candidates restored from
+    /// a checkpoint that did not keep the random stream.
+    pub fn sampling_recipe(&self) -> Option<SamplingRecipe> {
+        Some(SamplingRecipe {
+            generation: self.generation,
+            mode: self.config.mode,
+            level_sizes: self.level_sizes.clone(),
+            optimizers: self
+                .optimizers
+                .iter()
+                .map(|o| o.sampling_recipe())
+                .collect::<Option<Vec<_>>>()?,
+        })
+    }
+
     /// Step size of each level (the joint optimiser's for every level in joint mode).
     pub fn sigmas(&self) -> Vec<f64> {
         match self.config.mode {
@@ -337,7 +355,7 @@ impl PopulationTrainer {
     }
 }
 
-fn split(x: &[f64], sizes: &[usize]) -> Vec<Vec<f32>> {
+pub(crate) fn split(x: &[f64], sizes: &[usize]) -> Vec<Vec<f32>> {
     let mut out = Vec::with_capacity(sizes.len());
     let mut at = 0;
     for &s in sizes {
@@ -412,6 +430,27 @@ mod tests {
             }
             assert_eq!(a.means(), b.means());
             assert!(PopulationTrainer::from_state(a.state(), &[4, 6]).is_err());
+        }
+    }
+
+    #[test]
+    fn a_sampling_recipe_rebuilds_the_generation() {
+        for mode in [OptimizationMode::PerLevel, OptimizationMode::Joint] {
+            let cfg = OptimizerConfig {
+                population: 6,
+                mode,
+                ..Default::default()
+            };
+            let mut t = PopulationTrainer::new(cfg, vec![4, 3], 5).unwrap();
+            assert!(t.sampling_recipe().is_none());
+            for _ in 0..3 {
+                let means = t.means();
+                let g = t.ask();
+                let r = t.sampling_recipe().unwrap();
+                assert_eq!(r.candidates(), g.candidates);
+                assert_eq!(r.means(), means);
+                t.tell(&g, &quad_returns(&g)).unwrap();
+            }
         }
     }
 

@@ -54,10 +54,16 @@ pub enum Hop {
     /// data plane and the runtime's bookkeeping cost (simulator). A
     /// duration, not an interval: in the histograms, not in the trace.
     Transport = 8,
+    /// `fgrl cluster`: the trainer sent a part of a batch → a worker host
+    /// received it (trainer; wall clocks of two machines).
+    ParamsToHost = 9,
+    /// `fgrl cluster`: a worker host sent a part's returns → the trainer
+    /// received them (trainer; wall clocks of two machines).
+    ReturnsFromHost = 10,
 }
 
 /// Every hop, in table order (which is also their numbering).
-pub const HOPS: [Hop; 9] = [
+pub const HOPS: [Hop; 11] = [
     Hop::SimToPolicy,
     Hop::PolicyCompute,
     Hop::PolicyToSim,
@@ -67,6 +73,8 @@ pub const HOPS: [Hop; 9] = [
     Hop::ReturnsToTrainer,
     Hop::Batch,
     Hop::Transport,
+    Hop::ParamsToHost,
+    Hop::ReturnsFromHost,
 ];
 
 impl Hop {
@@ -82,6 +90,8 @@ impl Hop {
             Hop::ReturnsToTrainer => "returns_to_trainer",
             Hop::Batch => "batch",
             Hop::Transport => "transport",
+            Hop::ParamsToHost => "params_to_host",
+            Hop::ReturnsFromHost => "returns_from_host",
         }
     }
     /// The role whose process records this hop.
@@ -89,7 +99,9 @@ impl Hop {
         match self {
             Hop::SimToPolicy | Hop::PolicyCompute | Hop::ParamsToPolicy => "policy",
             Hop::PolicyToSim | Hop::SimStep | Hop::RoundTrip | Hop::Transport => "sim",
-            Hop::ReturnsToTrainer | Hop::Batch => "trainer",
+            Hop::ReturnsToTrainer | Hop::Batch | Hop::ParamsToHost | Hop::ReturnsFromHost => {
+                "trainer"
+            }
         }
     }
     /// By name.

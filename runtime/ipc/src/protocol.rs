@@ -111,7 +111,12 @@ pub struct ParamsHeader {
     /// Evaluation episodes of the previous generation's means that lead a
     /// training batch (0: none).
     pub lead_eval_episodes: u32,
-    /// Padding (zero).
+    /// The generation's index of the payload's first training set (0 for
+    /// a whole generation). `fgrl cluster` sends a worker host's policy a
+    /// contiguous part of a generation, sets `reserved .. reserved +
+    /// num_sets`; their tags and seeds are those of the whole generation.
+    /// (The field keeps its name so that the layout, and every peer's
+    /// fingerprint, stay as they are; 0 means what it always did.)
     pub reserved: u32,
 }
 
@@ -185,14 +190,22 @@ impl ParamsHeader {
                 payload_set: self.payload_set(j),
             };
         }
-        let (set, episode, seed) = batch_job(
-            self.run_seed,
-            self.generation,
-            self.phase == Phase::Eval as u32,
-            self.common_seeds != 0,
-            self.episodes_per_set as usize,
-            j - lead,
-        );
+        let (set, episode, seed) = if self.reserved == 0 {
+            batch_job(
+                self.run_seed,
+                self.generation,
+                self.phase == Phase::Eval as u32,
+                self.common_seeds != 0,
+                self.episodes_per_set as usize,
+                j - lead,
+            )
+        } else {
+            // A part of a generation: set numbers (and seeds) count from its first set.
+            let eps = self.episodes_per_set.max(1) as usize;
+            let set = self.reserved as usize + (j - lead) / eps;
+            let episode = (j - lead) % eps;
+            (set, episode, self.episode_seed(set, episode))
+        };
         Job {
             tag: EpisodeTag {
                 generation: self.generation,
@@ -916,6 +929,48 @@ mod tests {
         h.phase = Phase::Eval as u32;
         assert_eq!(h.episode_seed(0, 5), eval_episode_seed(9, 3, 5));
         assert_eq!(h.num_jobs(), 8);
+    }
+
+    #[test]
+    fn a_part_of_a_generation_has_the_whole_generations_tags_and_seeds() {
+        let whole = ParamsHeader {
+            phase: Phase::Train as u32,
+            generation: 4,
+            run_seed: 7,
+            num_sets: 6,
+            episodes_per_set: 2,
+            lead_eval_episodes: 3,
+            ..ParamsHeader::default()
+        };
+        for common in [0, 1] {
+            let whole = ParamsHeader {
+                common_seeds: common,
+                ..whole
+            };
+            // Sets 2..5 with the evaluation leading, then sets 5..6 alone.
+            let part = ParamsHeader {
+                num_sets: 3,
+                reserved: 2,
+                ..whole
+            };
+            let tail = ParamsHeader {
+                num_sets: 1,
+                reserved: 5,
+                lead_eval_episodes: 0,
+                ..whole
+            };
+            for j in 0..3 {
+                assert_eq!(part.job(j), whole.job(j));
+            }
+            for j in 3..part.num_jobs() {
+                let w = whole.job(j + 4);
+                assert_eq!((part.job(j).tag, part.job(j).seed), (w.tag, w.seed));
+                assert_eq!(part.job(j).payload_set, 1 + (j - 3) / 2);
+            }
+            let w = whole.job(3 + 10 + 1);
+            assert_eq!((tail.job(1).tag, tail.job(1).seed), (w.tag, w.seed));
+            assert_eq!(tail.job(1).payload_set, 0);
+        }
     }
 
     #[test]

@@ -153,7 +153,36 @@ impl IpcRunner {
                 )));
             }
         }
-        self.send_batch(&sets, &mut h)?;
+        let levels = self.sizes.len();
+        Ok(self
+            .exchange(&mut h, &sets)?
+            .iter()
+            .map(|r| EpisodeResult {
+                returns: r.returns[..levels].to_vec(),
+                steps: r.steps,
+                stats: stats_from_wire(r.flags, r.success, r.nmi),
+            })
+            .collect())
+    }
+
+    /// A batch header of this runner's levels and session, for `phase`
+    /// (what a worker host of `fgrl cluster` fills in for a part of a
+    /// generation).
+    pub fn batch_header(&self, phase: Phase) -> ParamsHeader {
+        self.header(phase)
+    }
+
+    /// Sends the batch `h` with the parameter sets `sets` (the payload, in
+    /// order) to the policy and waits for its returns, in job order with
+    /// their tags checked; sent again until the policy acknowledges it and
+    /// whenever a restarted policy says hello.
+    pub fn exchange(
+        &mut self,
+        h: &mut ParamsHeader,
+        sets: &[&Vec<Vec<f32>>],
+    ) -> Result<Vec<EpisodeReturn>, IpcError> {
+        let sets = sets.to_vec();
+        self.send_batch(&sets, h)?;
         let first_sent_ns = h.sent_ns;
         let mut sent_at = Instant::now();
         let mut acked_by: Option<u64> = None;
@@ -176,7 +205,7 @@ impl IpcRunner {
                             "fgrl trainer: the policy process was restarted; sending generation {} again",
                             h.generation
                         );
-                        self.send_batch(&sets, &mut h)?;
+                        self.send_batch(&sets, h)?;
                         sent_at = Instant::now();
                         acked_by = None;
                     }
@@ -200,7 +229,6 @@ impl IpcRunner {
                         h.num_jobs()
                     )));
                 }
-                let levels = self.sizes.len();
                 return sample
                     .payload()
                     .iter()
@@ -213,11 +241,7 @@ impl IpcRunner {
                                 r.tag
                             )));
                         }
-                        Ok(EpisodeResult {
-                            returns: r.returns[..levels].to_vec(),
-                            steps: r.steps,
-                            stats: stats_from_wire(r.flags, r.success, r.nmi),
-                        })
+                        Ok(*r)
                     })
                     .collect();
             }
@@ -235,7 +259,7 @@ impl IpcRunner {
                         h.generation
                     );
                 }
-                self.send_batch(&sets, &mut h)?;
+                self.send_batch(&sets, h)?;
                 sent_at = Instant::now();
             }
             if self

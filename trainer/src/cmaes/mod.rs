@@ -35,11 +35,13 @@
 mod error;
 mod full;
 mod params;
+mod recipe;
 mod sep;
 mod state;
 mod timing;
 
 pub use error::CmaError;
+pub use recipe::SepRecipe;
 pub use state::CmaState;
 pub use timing::{time_ask_tell, AskTellTiming};
 
@@ -152,6 +154,9 @@ pub struct CmaEs {
     candidates: Vec<Vec<f64>>,
     /// `ask` produced `candidates` and `tell` has not consumed them yet.
     pending: bool,
+    /// The random stream as the pending `ask` found it: with the mean, σ
+    /// and the diagonal it rebuilds the candidates ([`SepRecipe`]).
+    rng_at_ask: Option<ChaCha8Rng>,
     best: Option<(f64, Vec<f64>)>,
     // Scratch buffers (not part of the state).
     order: Vec<usize>,
@@ -236,6 +241,7 @@ impl CmaEs {
             z,
             candidates,
             pending: is_pending,
+            rng_at_ask: None,
             best,
             order: (0..lambda).collect(),
             zw: vec![0.0; n],
@@ -255,6 +261,7 @@ impl CmaEs {
     /// Calling `ask` again before `tell` returns the same candidates.
     pub fn ask(&mut self) -> &[Vec<f64>] {
         if !self.pending {
+            self.rng_at_ask = Some(self.rng.clone());
             for v in &mut self.z {
                 *v = self.rng.sample(StandardNormal);
             }
@@ -414,6 +421,23 @@ impl CmaEs {
                     .map(|c| self.sigma * c.sqrt())
                     .collect()
             }
+        }
+    }
+
+    /// What rebuilds the pending candidates of a separable optimiser exactly
+    /// (mean, σ, diagonal and the random stream before `ask`): the few
+    /// numbers a worker host needs instead of λ parameter vectors. `None`
+    /// for full covariance (sampling needs B·D, n² numbers) or before `ask`.
+    pub fn sampling_recipe(&self) -> Option<SepRecipe> {
+        match (&self.cov, self.pending, &self.rng_at_ask) {
+            (Cov::Sep(s), true, Some(rng)) => Some(SepRecipe {
+                population: self.config.population,
+                sigma: self.sigma,
+                mean: self.mean.clone(),
+                d: s.d.clone(),
+                rng: rng.clone(),
+            }),
+            _ => None,
         }
     }
 

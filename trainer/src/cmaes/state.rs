@@ -53,6 +53,10 @@ enum EigenState {
 struct PendingState {
     z: Vec<f64>,
     candidates: Vec<Vec<f64>>,
+    /// The random stream as `ask` found it (what a [`super::SepRecipe`]
+    /// carries); absent in checkpoints written before it was kept.
+    #[serde(default)]
+    rng_at_ask: Option<ChaCha8Rng>,
 }
 
 #[derive(Clone, Debug, Serialize, Deserialize)]
@@ -116,6 +120,7 @@ pub(super) fn snapshot(es: &CmaEs) -> CmaState {
         pending: es.pending.then(|| PendingState {
             z: es.z.clone(),
             candidates: es.candidates.clone(),
+            rng_at_ask: es.rng_at_ask.clone(),
         }),
         best: es.best.as_ref().map(|(fitness, x)| BestState {
             fitness: *fitness,
@@ -213,7 +218,8 @@ pub(super) fn restore(s: CmaState) -> Result<CmaEs, CmaError> {
             ))
         }
     };
-    Ok(CmaEs::assemble(
+    let rng_at_ask = s.pending.as_ref().and_then(|p| p.rng_at_ask.clone());
+    let mut es = CmaEs::assemble(
         s.config,
         s.generation,
         s.mean,
@@ -224,5 +230,7 @@ pub(super) fn restore(s: CmaState) -> Result<CmaEs, CmaError> {
         s.rng,
         s.pending.map(|p| (p.z, p.candidates)),
         s.best.map(|b| (b.fitness, b.x)),
-    ))
+    );
+    es.rng_at_ask = rng_at_ask;
+    Ok(es)
 }

@@ -1,0 +1,397 @@
+//! The worker host of `fgrl cluster`: `fgrl host` and its serving process.
+//!
+//! `fgrl host --connect tcp/TRAINER:PORT` asks the trainer whether it would
+//! be admitted ([`probe`]: token, protocol version, run id) and for the
+//! run's config, then starts the policy process and the simulators exactly
+//! as `fgrl launch` does, under a run id of its own (its own iceoryx2
+//! resources), with one difference: in the trainer's seat runs
+//! `fgrl host-worker` ([`serve`]). The worker joins the trainer over zenoh
+//! and runs the parts of batches it is sent through the host's policy,
+//! rebuilding the candidates from the generation's [`SamplingRecipe`] when it
+//! gets one, and sends the per-episode, per-level returns back.
+//!
+//! The worker re-joins a trainer that went away (a restarted trainer of the
+//! same run admits it again) and ends, with the host's processes, when the
+//! trainer says the run is over. It must not decide anything about the run:
+//! which part it runs and what is kept is the trainer's
+//! ([`super::dispatch`]).
+
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::{mpsc, Arc};
+use std::time::{Duration, Instant};
+
+use fgrl_ipc::protocol::{random_id, ParamsHeader, Phase};
+use fgrl_ipc::RunNode;
+use fgrl_trainer::SamplingRecipe;
+use iceoryx2_bb_posix::signal::SignalHandler;
+use zenoh::qos::CongestionControl;
+use zenoh::sample::SampleKind;
+use zenoh::{Session, Wait};
+
+use super::wire::{self, Hello, JoinReply, PartMsg, PartOutcome, PartParams, ReturnsMsg, WireReturn};
+use super::{net, ClusterConfig, ClusterError};
+use crate::config::RunConfig;
+use crate::processes::ProcessGraph;
+use crate::roles::IpcRunner;
+
+/// Who a host is, as it presents itself to the trainer.
+#[derive(Clone, Debug)]
+pub struct HostIdentity {
+    /// Random per `fgrl host` process (its worker keeps it across restarts).
+    pub host: u64,
+    /// For the trainer's log.
+    pub name: String,
+    /// The token it presents.
+    pub token: String,
+    /// The run it wants (`None`: the trainer's, whichever it is).
+    pub run_id: Option<String>,
+    /// Environment slots it offers.
+    pub slots: usize,
+}
+
+impl HostIdentity {
+    fn hello(&self, ready: bool) -> Hello {
+        Hello {
+            protocol: wire::CLUSTER_PROTOCOL,
+            fingerprint: fgrl_ipc::protocol::LAYOUT_FINGERPRINT,
+            token: self.token.clone(),
+            run_id: self.run_id.clone(),
+            host: self.host,
+            slots: self.slots as u32,
+            name: self.name.clone(),
+            ready,
+        }
+    }
+}
+
+/// What the trainer answered.
+#[derive(Clone, Debug)]
+pub struct Welcome {
+    /// The run's id.
+    pub run_id: String,
+    /// The trainer process's session.
+    pub trainer_session: u64,
+    /// The run's resolved config.
+    pub config_toml: String,
+}
+
+/// Asks the trainer once per [`net::JOIN_QUERY_TIMEOUT`] until it answers
+/// or `wait` has passed; a refusal is an error naming what differed.
+fn ask_to_join(
+    session: &Session,
+    me: &HostIdentity,
+    ready: bool,
+    wait: Duration,
+    stop: &dyn Fn() -> bool,
+) -> Result<Welcome, ClusterError> {
+    let t0 = Instant::now();
+    let mut said = Instant::now();
+    loop {
+        let replies = session
+            .get(wire::JOIN_KEY)
+            .payload(wire::encode(&me.hello(ready)))
+            .timeout(net::JOIN_QUERY_TIMEOUT)
+            .wait()
+            .map_err(|e| ClusterError::Net(format!("join request: {e}")))?;
+        let asked = Instant::now();
+        while let Ok(reply) = replies.recv() {
+            let Ok(sample) = reply.result() else { continue };
+            match wire::decode::<JoinReply>(&sample.payload().to_bytes()) {
+                Ok(JoinReply::Welcome {
+                    run_id,
+                    trainer_session,
+                    config_toml,
+                }) => {
+                    return Ok(Welcome {
+                        run_id,
+                        trainer_session,
+                        config_toml,
+                    })
+                }
+                Ok(JoinReply::Refused { reason }) => return Err(ClusterError::Refused(reason)),
+                Err(e) => return Err(ClusterError::Protocol(e)),
+            }
+        }
+        if stop() {
+            return Err(ClusterError::Stopped);
+        }
+        if t0.elapsed() > wait {
+            return Err(ClusterError::NoTrainer(format!(
+                "no trainer answered within {:.0} s",
+                wait.as_secs_f64()
+            )));
+        }
+        if said.elapsed() > Duration::from_secs(10) {
+            eprintln!("fgrl host: waiting for the trainer to answer");
+            said = Instant::now();
+        }
+        // No route yet (the link is still being set up): try again shortly.
+        std::thread::sleep(Duration::from_millis(200).saturating_sub(asked.elapsed()));
+    }
+}
+
+/// `fgrl host`'s first step: is this host admitted, and what does the run
+/// run? Waits up to `wait` for a trainer to answer.
+pub fn probe(cfg: &ClusterConfig, me: &HostIdentity, wait: Duration) -> Result<Welcome, ClusterError> {
+    let session = net::host_session(cfg)?;
+    let r = ask_to_join(&session, me, false, wait, &|| false);
+    session.close().wait().ok();
+    r
+}
+
+/// What the serving process was told by `fgrl host`.
+pub struct WorkerPlan {
+    /// The host's own run id (its iceoryx2 resources).
+    pub local_run_id: String,
+    /// The run's config, as the trainer sent it (with the host's overrides).
+    pub config: RunConfig,
+    /// Where to connect, TLS, timeouts.
+    pub cluster: ClusterConfig,
+    /// Who this host is (`run_id` set: the run it was admitted to).
+    pub me: HostIdentity,
+    /// Where the host's profile goes.
+    pub profile_dir: Option<std::path::PathBuf>,
+}
+
+enum Incoming {
+    Part(Box<PartMsg>),
+    TrainerGone,
+    Bye,
+}
+
+/// The candidates of the last recipe received.
+struct RecipeCache {
+    generation: u64,
+    means: Vec<Vec<f32>>,
+    candidates: Vec<Vec<Vec<f32>>>,
+}
+
+/// Serves parts until the trainer says the run is over (Ok) or a signal
+/// stops it ([`ClusterError::Stopped`]).
+pub fn serve(plan: WorkerPlan) -> Result<(), ClusterError> {
+    let (_, policy) = crate::train::build_parts(&plan.config).map_err(|e| ClusterError::Host(e.to_string()))?;
+    let graph = ProcessGraph::from_config(&plan.config).map_err(|e| ClusterError::Host(e.to_string()))?;
+    let node = RunNode::open(&plan.local_run_id, "trainer")?;
+    let mut runner = IpcRunner::connect(
+        node,
+        policy.param_counts(),
+        plan.profile_dir.clone(),
+        plan.config.run.checkpoint_every,
+        graph.policy_wait,
+    )?;
+    let run = plan.me.run_id.clone().expect("admitted to a run");
+    let session = net::host_session(&plan.cluster)?;
+    let (tx, rx) = mpsc::channel();
+    let net_err = |what: &str, e: zenoh::Error| ClusterError::Net(format!("{what}: {e}"));
+    let part_tx = tx.clone();
+    let _parts = session
+        .declare_subscriber(wire::part_key(&run, plan.me.host))
+        .callback(move |s| match wire::decode::<PartMsg>(&s.payload().to_bytes()) {
+            Ok(m) => {
+                part_tx.send(Incoming::Part(Box::new(m))).ok();
+            }
+            Err(e) => tracing::warn!(error = %e, "undecodable part"),
+        })
+        .wait()
+        .map_err(|e| net_err("parts", e))?;
+    let gone_tx = tx.clone();
+    let _trainer = session
+        .liveliness()
+        .declare_subscriber(wire::trainer_key(&run))
+        .callback(move |s| {
+            if s.kind() == SampleKind::Delete {
+                gone_tx.send(Incoming::TrainerGone).ok();
+            }
+        })
+        .wait()
+        .map_err(|e| net_err("trainer presence", e))?;
+    let _bye = session
+        .declare_subscriber(wire::bye_key(&run))
+        .callback(move |_| {
+            tx.send(Incoming::Bye).ok();
+        })
+        .wait()
+        .map_err(|e| net_err("bye", e))?;
+    let _alive = session
+        .liveliness()
+        .declare_token(wire::alive_key(&run, plan.me.host))
+        .wait()
+        .map_err(|e| net_err("host presence", e))?;
+    let beating = Arc::new(AtomicBool::new(true));
+    let beat = beat_thread(session.clone(), run.clone(), plan.me.host, beating.clone());
+    let r = serve_loop(&session, &plan.me, &run, &rx, &mut runner);
+    beating.store(false, Ordering::SeqCst);
+    beat.join().ok();
+    if r.is_ok() {
+        runner.shutdown()?;
+    }
+    session.close().wait().ok();
+    r
+}
+
+fn beat_thread(session: Session, run: String, host: u64, on: Arc<AtomicBool>) -> std::thread::JoinHandle<()> {
+    std::thread::spawn(move || {
+        let key = wire::beat_key(&run);
+        let msg = wire::encode(&wire::Beat { host });
+        while on.load(Ordering::SeqCst) {
+            if let Err(e) = session.put(&key, msg.clone()).wait() {
+                tracing::debug!(error = %e, "heartbeat");
+            }
+            for _ in 0..10 {
+                if !on.load(Ordering::SeqCst) {
+                    break;
+                }
+                std::thread::sleep(Duration::from_millis(100));
+            }
+        }
+    })
+}
+
+fn serve_loop(
+    session: &Session,
+    me: &HostIdentity,
+    run: &str,
+    rx: &mpsc::Receiver<Incoming>,
+    runner: &mut IpcRunner,
+) -> Result<(), ClusterError> {
+    let stop = || SignalHandler::termination_requested();
+    let forever = Duration::from_secs(u64::MAX / 4);
+    let mut trainer = ask_to_join(session, me, true, forever, &stop)?.trainer_session;
+    eprintln!("fgrl host: {} joined run {run}", me.name);
+    let mut cache: Option<RecipeCache> = None;
+    let mut local_session = random_id();
+    loop {
+        if stop() {
+            return Err(ClusterError::Stopped);
+        }
+        match rx.recv_timeout(Duration::from_millis(250)) {
+            Ok(Incoming::Bye) => {
+                eprintln!("fgrl host: the run is over");
+                return Ok(());
+            }
+            Ok(Incoming::TrainerGone) => {
+                eprintln!("fgrl host: the trainer went away; joining it again when it is back");
+                cache = None;
+                trainer = ask_to_join(session, me, true, forever, &stop)?.trainer_session;
+                eprintln!("fgrl host: {} joined run {run} again", me.name);
+            }
+            Ok(Incoming::Part(m)) if m.trainer_session == trainer => {
+                let recv = wire::unix_ns();
+                local_session = local_session.wrapping_add(1);
+                let outcome = run_part(&m, &mut cache, runner, local_session)?;
+                let back = ReturnsMsg {
+                    host: me.host,
+                    trainer_session: m.trainer_session,
+                    batch: m.batch,
+                    part: m.part,
+                    outcome,
+                    part_sent_unix_ns: m.sent_unix_ns,
+                    recv_unix_ns: recv,
+                    sent_unix_ns: wire::unix_ns(),
+                };
+                session
+                    .put(wire::returns_key(run), wire::encode(&back))
+                    .congestion_control(CongestionControl::Block)
+                    .wait()
+                    .map_err(|e| ClusterError::Net(format!("sending returns: {e}")))?;
+            }
+            Ok(Incoming::Part(_)) => {} // of an earlier trainer process
+            Err(mpsc::RecvTimeoutError::Timeout) => {}
+            Err(mpsc::RecvTimeoutError::Disconnected) => {
+                return Err(ClusterError::Net("the zenoh session closed".into()))
+            }
+        }
+    }
+}
+
+/// The part's parameter sets (the leading evaluation's means first), from
+/// the message or rebuilt from the recipe; `Err` with the outcome to send
+/// when they cannot be had.
+fn part_sets(m: &PartMsg, cache: &mut Option<RecipeCache>) -> Result<Vec<Vec<Vec<f32>>>, PartOutcome> {
+    let (first, n) = (m.first_set as usize, m.num_sets as usize);
+    match &m.params {
+        PartParams::Explicit { sets } => Ok(sets.clone()),
+        PartParams::Recipe { recipe, hash } => {
+            if let Some(r) = recipe {
+                *cache = Some(rebuild(r));
+            }
+            let Some(c) = cache.as_ref().filter(|c| c.generation == m.generation) else {
+                return Err(PartOutcome::Failed(format!(
+                    "no recipe of generation {} on this host",
+                    m.generation
+                )));
+            };
+            if first + n > c.candidates.len() {
+                return Err(PartOutcome::Failed(format!(
+                    "sets {first}..{} of a generation of {}",
+                    first + n,
+                    c.candidates.len()
+                )));
+            }
+            let sets: Vec<Vec<Vec<f32>>> = (m.lead_eval > 0)
+                .then(|| c.means.clone())
+                .into_iter()
+                .chain(c.candidates[first..first + n].iter().cloned())
+                .collect();
+            if wire::hash_sets(&sets) != *hash {
+                return Err(PartOutcome::RecipeMismatch);
+            }
+            Ok(sets)
+        }
+    }
+}
+
+fn rebuild(r: &SamplingRecipe) -> RecipeCache {
+    RecipeCache {
+        generation: r.generation,
+        means: r.means(),
+        candidates: r.candidates(),
+    }
+}
+
+/// Runs one part through the host's policy. Errors of the local processes
+/// that a restart of theirs fixes are the IPC runner's to ride out; one it
+/// gives up on ends the worker (its supervisor starts it again).
+fn run_part(
+    m: &PartMsg,
+    cache: &mut Option<RecipeCache>,
+    runner: &mut IpcRunner,
+    local_session: u64,
+) -> Result<PartOutcome, ClusterError> {
+    let sets = match part_sets(m, cache) {
+        Ok(s) => s,
+        Err(outcome) => return Ok(outcome),
+    };
+    let mut h: ParamsHeader = runner.batch_header(if m.eval { Phase::Eval } else { Phase::Train });
+    h.generation = m.generation;
+    h.run_seed = m.run_seed;
+    h.common_seeds = m.common_seeds as u32;
+    h.num_sets = m.num_sets;
+    h.episodes_per_set = m.episodes_per_set;
+    h.lead_eval_episodes = m.lead_eval;
+    h.reserved = m.first_set;
+    // Every part is a batch of its own to the policy (same generation and phase).
+    h.trainer_session = local_session;
+    if h.payload_sets() != sets.len() {
+        return Ok(PartOutcome::Failed(format!(
+            "{} parameter sets for a part of {}",
+            sets.len(),
+            h.payload_sets()
+        )));
+    }
+    let refs: Vec<&Vec<Vec<f32>>> = sets.iter().collect();
+    let levels = h.num_levels as usize;
+    let returns = runner.exchange(&mut h, &refs)?;
+    Ok(PartOutcome::Done(
+        returns
+            .iter()
+            .map(|r| WireReturn {
+                returns: r.returns[..levels].to_vec(),
+                steps: r.steps,
+                flags: r.flags,
+                success: r.success,
+                nmi: r.nmi,
+            })
+            .collect(),
+    ))
+}

@@ -1,0 +1,141 @@
+//! # Worker hosts joined over zenoh (`fgrl cluster`, `fgrl host`)
+//!
+//! A run's trainer (`fgrl cluster CONFIG`) listens on a zenoh endpoint
+//! (`[cluster] listen`, loopback by default) and spreads each batch of
+//! episodes over the worker hosts that joined. A host (`fgrl host
+//! --connect ...`) starts its own policy process and simulators, exactly as
+//! `fgrl launch` does on one machine (iceoryx2 shared memory inside the
+//! host, under a run id of its own), supervises them, and runs the parts of
+//! each batch it is sent through its policy like a local trainer would.
+//!
+//! What crosses the network per generation and host is not the candidates'
+//! parameter vectors but the distribution they were drawn from (means,
+//! step sizes, diagonals and the random stream before the draws:
+//! [`fgrl_trainer::SamplingRecipe`]), a hash the host checks its rebuild
+//! against, and the part's set range; returns come back as per-episode,
+//! per-level scalars. Full covariance (sampling needs B·D, n² numbers) and
+//! an evaluation alone send the parameter sets of the part instead.
+//!
+//! Modules: [`cli`] (the commands), [`wire`] (messages, keys, admission), [`dispatch`] (who runs
+//! what: a state machine without I/O), [`net`] (zenoh sessions),
+//! [`trainer`] (the trainer's runner, a thin driver around the
+//! dispatcher) and [`host`] (the worker host).
+//!
+//! This module owns the cross-host layer only: it must not change what a
+//! batch computes (seeds, job order and results are those of `fgrl train`),
+//! and it talks to a host's own processes only through the trainer-policy
+//! channels of [`crate::roles::IpcRunner`].
+
+pub mod cli;
+pub mod dispatch;
+pub mod host;
+pub mod net;
+pub mod trainer;
+pub mod wire;
+
+use serde::{Deserialize, Serialize};
+
+use crate::config::RunConfig;
+
+/// The default endpoint: loopback, so nothing is reachable from another
+/// machine unless the config says so.
+pub const DEFAULT_LISTEN: &str = "tcp/127.0.0.1:7447";
+
+/// The `[cluster]` table of a run config (all optional).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ClusterConfig {
+    /// Where the trainer listens (a zenoh endpoint: `tcp/ADDR:PORT` or `tls/ADDR:PORT`).
+    #[serde(default = "default_listen")]
+    pub listen: String,
+    /// Where a host connects.
+    #[serde(default = "default_listen")]
+    pub connect: String,
+    /// The run's token (default: `$FGRL_CLUSTER_TOKEN`, else a random one
+    /// the trainer keeps in `RUN_DIR/cluster-token`).
+    #[serde(default)]
+    pub token: Option<String>,
+    /// Seconds after which a silent host (or link) counts as lost.
+    #[serde(default = "default_timeout")]
+    pub host_timeout: f64,
+    /// TLS: the certificate authority that signed the trainer's (and, for
+    /// mutual TLS, the hosts') certificate.
+    #[serde(default)]
+    pub tls_root_ca: Option<String>,
+    /// TLS: this side's certificate (PEM).
+    #[serde(default)]
+    pub tls_cert: Option<String>,
+    /// TLS: this side's private key (PEM).
+    #[serde(default)]
+    pub tls_key: Option<String>,
+}
+
+fn default_listen() -> String {
+    DEFAULT_LISTEN.into()
+}
+fn default_timeout() -> f64 {
+    10.0
+}
+
+impl Default for ClusterConfig {
+    fn default() -> Self {
+        ClusterConfig {
+            listen: default_listen(),
+            connect: default_listen(),
+            token: None,
+            host_timeout: default_timeout(),
+            tls_root_ca: None,
+            tls_cert: None,
+            tls_key: None,
+        }
+    }
+}
+
+impl ClusterConfig {
+    /// The `[cluster]` table of `cfg` (defaults without one).
+    pub fn from_run(cfg: &RunConfig) -> Result<Self, ClusterError> {
+        let c: ClusterConfig = match &cfg.cluster {
+            None => ClusterConfig::default(),
+            Some(t) => t
+                .clone()
+                .try_into()
+                .map_err(|e| ClusterError::Config(format!("[cluster]: {e}")))?,
+        };
+        if !(c.host_timeout.is_finite() && c.host_timeout >= 0.5) {
+            return Err(ClusterError::Config(format!(
+                "[cluster] host_timeout = {}: at least 0.5 s",
+                c.host_timeout
+            )));
+        }
+        Ok(c)
+    }
+}
+
+/// Errors of the cluster layer.
+#[derive(Debug, thiserror::Error)]
+pub enum ClusterError {
+    /// The `[cluster]` table or a flag is wrong.
+    #[error("{0}")]
+    Config(String),
+    /// zenoh failed.
+    #[error("cluster network: {0}")]
+    Net(String),
+    /// The trainer refused the host; the reason names what differed.
+    #[error("the trainer refused this host: {0}")]
+    Refused(String),
+    /// A peer sent something that does not fit.
+    #[error("cluster protocol: {0}")]
+    Protocol(String),
+    /// No trainer answered.
+    #[error("{0}")]
+    NoTrainer(String),
+    /// A process of the host failed.
+    #[error("{0}")]
+    Host(String),
+    /// The host's policy link failed.
+    #[error(transparent)]
+    Ipc(#[from] fgrl_ipc::IpcError),
+    /// Stopped by a signal.
+    #[error("stopped")]
+    Stopped,
+}

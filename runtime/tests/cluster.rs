@@ -1,0 +1,362 @@
+//! `fgrl cluster` with worker hosts (`fgrl host`) on one machine: each host
+//! is a process group of its own with its own iceoryx2 run id, and reaches
+//! the trainer only through zenoh on 127.0.0.1 (a free port per test, so
+//! the tests run side by side). The figures are those of in-process
+//! `fgrl train` with the same seed, whoever ran which episode: with two
+//! hosts, with one killed mid-run, with one joining late, and with the
+//! trainer killed and resumed. A host with a wrong token is refused.
+
+mod support;
+
+use std::io::Read;
+use std::os::unix::process::CommandExt;
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Output, Stdio};
+use std::time::{Duration, Instant};
+
+use fgrl_runtime::metrics::without_timing;
+
+const FGRL: &str = env!("CARGO_BIN_EXE_fgrl");
+const TOKEN: &str = "test-token-7f3a";
+
+fn config(name: &str) -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("../configs")
+        .join(name)
+}
+
+/// A port nobody listens on now.
+fn free_port() -> u16 {
+    std::net::TcpListener::bind("127.0.0.1:0")
+        .unwrap()
+        .local_addr()
+        .unwrap()
+        .port()
+}
+
+fn endpoint(port: u16) -> String {
+    format!("tcp/127.0.0.1:{port}")
+}
+
+/// A small clustering FGNN run.
+fn clustering(seed: u64, generations: u64) -> Vec<String> {
+    vec![
+        format!("run.generations={generations}"),
+        "optimizer.population=8".into(),
+        "run.episodes_per_candidate=2".into(),
+        "run.eval_episodes=6".into(),
+        "run.threads=1".into(),
+        format!("run.seed={seed}"),
+    ]
+}
+
+fn with_sets(mut c: Command, sets: &[String]) -> Command {
+    for s in sets {
+        c.arg("--set").arg(s);
+    }
+    c
+}
+
+/// In-process `fgrl train`, to compare with.
+fn train(cfg: &Path, sets: &[String], out: &Path) {
+    let mut c = Command::new(FGRL);
+    c.arg("train").arg(cfg).arg("--quiet").arg("--out").arg(out);
+    ok(with_sets(c, sets).stdin(Stdio::null()).output().unwrap(), "train");
+}
+
+/// Its own process group: the test can kill it with everything it started.
+fn spawn_group(mut c: Command) -> Child {
+    c.process_group(0)
+        .stdin(Stdio::null())
+        .stdout(Stdio::null())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap()
+}
+
+fn trainer(cfg: &Path, sets: &[String], port: u16, out: &Path) -> Child {
+    let mut c = Command::new(FGRL);
+    c.arg("cluster").arg(cfg).arg("--quiet").arg("--out").arg(out);
+    let mut s = sets.to_vec();
+    s.push(format!("cluster.listen=\"{}\"", endpoint(port)));
+    s.push(format!("cluster.token=\"{TOKEN}\""));
+    s.push("cluster.host_timeout=5".into());
+    spawn_group(with_sets(c, &s))
+}
+
+fn resume_trainer(port: u16, out: &Path) -> Child {
+    let mut c = Command::new(FGRL);
+    c.arg("cluster")
+        .arg("--resume")
+        .arg(out)
+        .arg("--quiet")
+        .arg("--listen")
+        .arg(endpoint(port));
+    spawn_group(c)
+}
+
+fn host(port: u16, token: &str, name: &str, dir: &Path) -> Child {
+    let mut c = Command::new(FGRL);
+    c.arg("host")
+        .arg("--connect")
+        .arg(endpoint(port))
+        .arg("--token")
+        .arg(token)
+        .arg("--sims")
+        .arg("1")
+        .arg("--slots")
+        .arg("3")
+        .arg("--set")
+        .arg("processes.policy.threads=1")
+        .arg("--name")
+        .arg(name)
+        .arg("--dir")
+        .arg(dir)
+        .arg("--wait")
+        .arg("60");
+    spawn_group(c)
+}
+
+fn ok(o: Output, what: &str) {
+    assert!(
+        o.status.success(),
+        "{what}: {:?}\n{}",
+        o.status,
+        String::from_utf8_lossy(&o.stderr)
+    );
+}
+
+/// Waits for `c` at most `secs`; its output (killed, group and all, when it overran).
+fn finish(mut c: Child, secs: u64, what: &str) -> Output {
+    let t0 = Instant::now();
+    while c.try_wait().unwrap().is_none() {
+        if t0.elapsed() > Duration::from_secs(secs) {
+            kill_group(&c);
+            let o = c.wait_with_output().unwrap();
+            panic!(
+                "{what} did not end within {secs} s\n{}",
+                String::from_utf8_lossy(&o.stderr)
+            );
+        }
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    c.wait_with_output().unwrap()
+}
+
+fn kill_group(c: &Child) {
+    // SAFETY: killpg takes plain integers; the group is the child's own
+    // (spawned with process_group(0)), so nothing else is signalled.
+    unsafe {
+        libc::killpg(c.id() as libc::pid_t, libc::SIGKILL);
+    }
+}
+
+/// metrics.csv without the wall-time columns.
+fn figures(dir: &Path) -> Vec<String> {
+    without_timing(&std::fs::read_to_string(dir.join("metrics.csv")).unwrap_or_default())
+}
+
+/// Waits until the run has written `rows` generations.
+fn wait_rows(dir: &Path, rows: usize, secs: u64) {
+    let t0 = Instant::now();
+    while figures(dir).len() < rows + 1 {
+        assert!(
+            t0.elapsed() < Duration::from_secs(secs),
+            "{} generations not reached within {secs} s",
+            rows
+        );
+        std::thread::sleep(Duration::from_millis(50));
+    }
+}
+
+/// Per host name, the parts it finished per generation (the trainer's
+/// `profile/cluster.jsonl`).
+fn parts_by_host(run: &Path) -> Vec<(u64, String, u64)> {
+    let text = std::fs::read_to_string(run.join("profile/cluster.jsonl")).unwrap();
+    let mut out = Vec::new();
+    for line in text.lines() {
+        let v: serde_json::Value = serde_json::from_str(line).unwrap();
+        let g = v["generation"].as_u64().unwrap();
+        for h in v["hosts"].as_array().unwrap() {
+            out.push((
+                g,
+                h["name"].as_str().unwrap().to_string(),
+                h["parts"].as_u64().unwrap(),
+            ));
+        }
+    }
+    out
+}
+
+/// A killed host's shared memory, removed as `fgrl launch` would.
+fn clean_killed_host(dir: &Path) {
+    let id = std::fs::read_to_string(dir.join("local-run-id")).unwrap();
+    let id = id.trim();
+    fgrl_ipc::cleanup_dead_nodes(id).unwrap();
+    fgrl_ipc::remove_run_files(id, Duration::ZERO).unwrap();
+    support::assert_no_leftovers(id);
+}
+
+fn stderr_of(c: &mut Child) -> String {
+    let mut s = String::new();
+    c.stderr.take().unwrap().read_to_string(&mut s).ok();
+    s
+}
+
+#[test]
+fn two_hosts_train_clustering_like_train() {
+    let tmp = tempfile::tempdir().unwrap();
+    let d = |n: &str| tmp.path().join(n);
+    let cfg = config("clustering/fgnn.toml");
+    let sets = clustering(5, 3);
+    train(&cfg, &sets, &d("train"));
+    let port = free_port();
+    let t = trainer(&cfg, &sets, port, &d("cluster"));
+    let a = host(port, TOKEN, "a", &d("host-a"));
+    let b = host(port, TOKEN, "b", &d("host-b"));
+    ok(finish(t, 240, "trainer"), "trainer");
+    // The hosts stop with the run.
+    ok(finish(a, 60, "host a"), "host a");
+    ok(finish(b, 60, "host b"), "host b");
+    let f = figures(&d("cluster"));
+    assert_eq!(f.len(), 4, "header + 3 generations");
+    assert_eq!(f, figures(&d("train")), "cluster and train differ");
+    // Both hosts ran episodes.
+    let parts = parts_by_host(&d("cluster"));
+    for name in ["a", "b"] {
+        assert!(
+            parts.iter().any(|(_, n, p)| n == name && *p > 0),
+            "host {name} ran nothing: {parts:?}"
+        );
+    }
+    for h in ["host-a", "host-b"] {
+        let id = std::fs::read_to_string(d(h).join("local-run-id")).unwrap();
+        support::assert_no_leftovers(id.trim());
+    }
+}
+
+#[cfg(feature = "mujoco")]
+#[test]
+fn two_hosts_train_walker_like_train() {
+    let tmp = tempfile::tempdir().unwrap();
+    let d = |n: &str| tmp.path().join(n);
+    let sets: Vec<String> = [
+        "run.generations=2",
+        "optimizer.population=6",
+        "run.eval_episodes=2",
+        "run.threads=1",
+        "env.max_steps=30",
+        "run.seed=3",
+    ]
+    .iter()
+    .map(|s| s.to_string())
+    .collect();
+    train(&config("walker.toml"), &sets, &d("train"));
+    let port = free_port();
+    let t = trainer(&config("launch/walker-fgnn.toml"), &sets, port, &d("cluster"));
+    let a = host(port, TOKEN, "a", &d("host-a"));
+    let b = host(port, TOKEN, "b", &d("host-b"));
+    ok(finish(t, 300, "trainer"), "trainer");
+    ok(finish(a, 60, "host a"), "host a");
+    ok(finish(b, 60, "host b"), "host b");
+    let f = figures(&d("cluster"));
+    assert_eq!(f.len(), 3, "header + 2 generations");
+    assert_eq!(f, figures(&d("train")), "cluster and train differ");
+}
+
+#[test]
+fn a_wrong_token_is_refused_and_named() {
+    let tmp = tempfile::tempdir().unwrap();
+    let d = |n: &str| tmp.path().join(n);
+    let cfg = config("clustering/fgnn.toml");
+    let port = free_port();
+    let mut t = trainer(&cfg, &clustering(1, 2), port, &d("cluster"));
+    let o = finish(host(port, "not-the-token", "intruder", &d("host")), 60, "host");
+    kill_group(&t);
+    t.wait().unwrap();
+    let trainer_err = stderr_of(&mut t);
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(!o.status.success(), "a wrong token was admitted");
+    assert!(err.contains("refused") && err.contains("token"), "{err}");
+    assert!(
+        trainer_err.contains("refused host intruder") && trainer_err.contains("token"),
+        "{trainer_err}"
+    );
+    assert!(figures(&d("cluster")).len() <= 1, "no generation ran");
+    assert!(!d("host").join("local-run-id").exists(), "the host started nothing");
+}
+
+#[test]
+fn a_host_killed_mid_run_leaves_the_figures_unchanged() {
+    let tmp = tempfile::tempdir().unwrap();
+    let d = |n: &str| tmp.path().join(n);
+    let cfg = config("clustering/fgnn.toml");
+    let sets = clustering(7, 6);
+    train(&cfg, &sets, &d("train"));
+    let port = free_port();
+    let t = trainer(&cfg, &sets, port, &d("cluster"));
+    let a = host(port, TOKEN, "a", &d("host-a"));
+    let b = host(port, TOKEN, "b", &d("host-b"));
+    wait_rows(&d("cluster"), 2, 240);
+    // Host a, its worker, policy and simulator, all at once.
+    kill_group(&a);
+    let _ = finish(a, 30, "killed host a");
+    clean_killed_host(&d("host-a"));
+    let o = finish(t, 240, "trainer");
+    ok(o, "trainer");
+    ok(finish(b, 60, "host b"), "host b");
+    assert_eq!(figures(&d("cluster")), figures(&d("train")), "cluster and train differ");
+    // Host b ran the generations after the loss alone.
+    let parts = parts_by_host(&d("cluster"));
+    let last = parts.iter().map(|(g, _, _)| *g).max().unwrap();
+    assert!(
+        parts.iter().any(|(g, n, p)| *g == last && n == "b" && *p > 0),
+        "{parts:?}"
+    );
+    assert!(!parts.iter().any(|(g, n, _)| *g == last && n == "a"), "{parts:?}");
+}
+
+#[test]
+fn a_host_joining_late_takes_parts_with_the_figures_unchanged() {
+    let tmp = tempfile::tempdir().unwrap();
+    let d = |n: &str| tmp.path().join(n);
+    let cfg = config("clustering/fgnn.toml");
+    let sets = clustering(9, 6);
+    train(&cfg, &sets, &d("train"));
+    let port = free_port();
+    let t = trainer(&cfg, &sets, port, &d("cluster"));
+    let a = host(port, TOKEN, "a", &d("host-a"));
+    wait_rows(&d("cluster"), 2, 240);
+    let b = host(port, TOKEN, "b", &d("host-b"));
+    ok(finish(t, 240, "trainer"), "trainer");
+    ok(finish(a, 60, "host a"), "host a");
+    ok(finish(b, 60, "host b"), "host b");
+    assert_eq!(figures(&d("cluster")), figures(&d("train")), "cluster and train differ");
+    let parts = parts_by_host(&d("cluster"));
+    let first_b = parts.iter().filter(|(_, n, _)| n == "b").map(|(g, _, _)| *g).min();
+    assert!(first_b.is_some_and(|g| g >= 2), "b was there from the start: {parts:?}");
+    assert!(parts.iter().any(|(_, n, p)| n == "b" && *p > 0), "b ran nothing: {parts:?}");
+}
+
+#[test]
+fn a_trainer_killed_and_resumed_is_rejoined_and_every_generation_appears_once() {
+    let tmp = tempfile::tempdir().unwrap();
+    let d = |n: &str| tmp.path().join(n);
+    let cfg = config("clustering/fgnn.toml");
+    let sets = clustering(11, 6);
+    train(&cfg, &sets, &d("train"));
+    let port = free_port();
+    let t = trainer(&cfg, &sets, port, &d("cluster"));
+    let a = host(port, TOKEN, "a", &d("host-a"));
+    let b = host(port, TOKEN, "b", &d("host-b"));
+    wait_rows(&d("cluster"), 2, 240);
+    kill_group(&t);
+    let _ = finish(t, 30, "killed trainer");
+    let t = resume_trainer(port, &d("cluster"));
+    ok(finish(t, 240, "resumed trainer"), "resumed trainer");
+    ok(finish(a, 60, "host a"), "host a");
+    ok(finish(b, 60, "host b"), "host b");
+    let f = figures(&d("cluster"));
+    assert_eq!(f.len(), 7, "header + 6 generations, each once: {f:?}");
+    assert_eq!(f, figures(&d("train")), "cluster and train differ");
+}
