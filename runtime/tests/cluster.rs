@@ -61,7 +61,10 @@ fn with_sets(mut c: Command, sets: &[String]) -> Command {
 fn train(cfg: &Path, sets: &[String], out: &Path) {
     let mut c = Command::new(FGRL);
     c.arg("train").arg(cfg).arg("--quiet").arg("--out").arg(out);
-    ok(with_sets(c, sets).stdin(Stdio::null()).output().unwrap(), "train");
+    ok(
+        with_sets(c, sets).stdin(Stdio::null()).output().unwrap(),
+        "train",
+    );
 }
 
 /// Its own process group: the test can kill it with everything it started.
@@ -76,7 +79,11 @@ fn spawn_group(mut c: Command) -> Child {
 
 fn trainer(cfg: &Path, sets: &[String], port: u16, out: &Path) -> Child {
     let mut c = Command::new(FGRL);
-    c.arg("cluster").arg(cfg).arg("--quiet").arg("--out").arg(out);
+    c.arg("cluster")
+        .arg(cfg)
+        .arg("--quiet")
+        .arg("--out")
+        .arg(out);
     let mut s = sets.to_vec();
     s.push(format!("cluster.listen=\"{}\"", endpoint(port)));
     s.push(format!("cluster.token=\"{TOKEN}\""));
@@ -253,7 +260,12 @@ fn two_hosts_train_walker_like_train() {
     .collect();
     train(&config("walker.toml"), &sets, &d("train"));
     let port = free_port();
-    let t = trainer(&config("launch/walker-fgnn.toml"), &sets, port, &d("cluster"));
+    let t = trainer(
+        &config("launch/walker-fgnn.toml"),
+        &sets,
+        port,
+        &d("cluster"),
+    );
     let a = host(port, TOKEN, "a", &d("host-a"));
     let b = host(port, TOKEN, "b", &d("host-b"));
     ok(finish(t, 300, "trainer"), "trainer");
@@ -271,7 +283,11 @@ fn a_wrong_token_is_refused_and_named() {
     let cfg = config("clustering/fgnn.toml");
     let port = free_port();
     let mut t = trainer(&cfg, &clustering(1, 2), port, &d("cluster"));
-    let o = finish(host(port, "not-the-token", "intruder", &d("host")), 60, "host");
+    let o = finish(
+        host(port, "not-the-token", "intruder", &d("host")),
+        60,
+        "host",
+    );
     kill_group(&t);
     t.wait().unwrap();
     let trainer_err = stderr_of(&mut t);
@@ -283,7 +299,10 @@ fn a_wrong_token_is_refused_and_named() {
         "{trainer_err}"
     );
     assert!(figures(&d("cluster")).len() <= 1, "no generation ran");
-    assert!(!d("host").join("local-run-id").exists(), "the host started nothing");
+    assert!(
+        !d("host").join("local-run-id").exists(),
+        "the host started nothing"
+    );
 }
 
 #[test]
@@ -305,15 +324,24 @@ fn a_host_killed_mid_run_leaves_the_figures_unchanged() {
     let o = finish(t, 240, "trainer");
     ok(o, "trainer");
     ok(finish(b, 60, "host b"), "host b");
-    assert_eq!(figures(&d("cluster")), figures(&d("train")), "cluster and train differ");
+    assert_eq!(
+        figures(&d("cluster")),
+        figures(&d("train")),
+        "cluster and train differ"
+    );
     // Host b ran the generations after the loss alone.
     let parts = parts_by_host(&d("cluster"));
     let last = parts.iter().map(|(g, _, _)| *g).max().unwrap();
     assert!(
-        parts.iter().any(|(g, n, p)| *g == last && n == "b" && *p > 0),
+        parts
+            .iter()
+            .any(|(g, n, p)| *g == last && n == "b" && *p > 0),
         "{parts:?}"
     );
-    assert!(!parts.iter().any(|(g, n, _)| *g == last && n == "a"), "{parts:?}");
+    assert!(
+        !parts.iter().any(|(g, n, _)| *g == last && n == "a"),
+        "{parts:?}"
+    );
 }
 
 #[test]
@@ -331,11 +359,25 @@ fn a_host_joining_late_takes_parts_with_the_figures_unchanged() {
     ok(finish(t, 240, "trainer"), "trainer");
     ok(finish(a, 60, "host a"), "host a");
     ok(finish(b, 60, "host b"), "host b");
-    assert_eq!(figures(&d("cluster")), figures(&d("train")), "cluster and train differ");
+    assert_eq!(
+        figures(&d("cluster")),
+        figures(&d("train")),
+        "cluster and train differ"
+    );
     let parts = parts_by_host(&d("cluster"));
-    let first_b = parts.iter().filter(|(_, n, _)| n == "b").map(|(g, _, _)| *g).min();
-    assert!(first_b.is_some_and(|g| g >= 2), "b was there from the start: {parts:?}");
-    assert!(parts.iter().any(|(_, n, p)| n == "b" && *p > 0), "b ran nothing: {parts:?}");
+    let first_b = parts
+        .iter()
+        .filter(|(_, n, _)| n == "b")
+        .map(|(g, _, _)| *g)
+        .min();
+    assert!(
+        first_b.is_some_and(|g| g >= 2),
+        "b was there from the start: {parts:?}"
+    );
+    assert!(
+        parts.iter().any(|(_, n, p)| n == "b" && *p > 0),
+        "b ran nothing: {parts:?}"
+    );
 }
 
 #[test]

@@ -10,8 +10,8 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
-use crate::recipe::SamplingRecipe;
 use crate::cmaes::{CmaConfig, CmaError, CmaEs, CmaState, CovarianceModel};
+use crate::recipe::SamplingRecipe;
 
 /// How the hierarchy's parameters are split between optimisers.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]

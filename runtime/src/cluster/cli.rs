@@ -147,7 +147,8 @@ fn cluster_table(path: Option<&Path>) -> Result<ClusterConfig> {
 fn stop_flag() -> Result<Arc<AtomicBool>> {
     let stop = Arc::new(AtomicBool::new(false));
     let s = stop.clone();
-    ctrlc::set_handler(move || s.store(true, Ordering::SeqCst)).context("installing the Ctrl-C handler")?;
+    ctrlc::set_handler(move || s.store(true, Ordering::SeqCst))
+        .context("installing the Ctrl-C handler")?;
     Ok(stop)
 }
 
@@ -169,7 +170,10 @@ pub fn cluster_cmd(a: ClusterArgs) -> Result<i32> {
             let cfg = RunConfig::load(path, &set)?;
             let id = a.run_id.clone().unwrap_or_else(|| default_run_id(&cfg));
             fgrl_ipc::check_run_id(&id)?;
-            let dir = a.out.clone().unwrap_or_else(|| crate::run_folder::default_dir(&cfg));
+            let dir = a
+                .out
+                .clone()
+                .unwrap_or_else(|| crate::run_folder::default_dir(&cfg));
             let exp = Experiment::create(cfg, &dir)?;
             std::fs::write(dir.join(RUN_ID_FILE), format!("{id}\n"))?;
             (exp, id)
@@ -243,19 +247,22 @@ pub fn host_cmd(a: HostArgs) -> Result<i32> {
     let host = fgrl_ipc::protocol::random_id();
     let mut me = HostIdentity {
         host,
-        name: a.name.clone().unwrap_or_else(|| format!("host-{}", std::process::id())),
+        name: a
+            .name
+            .clone()
+            .unwrap_or_else(|| format!("host-{}", std::process::id())),
         token: token.clone(),
         run_id: a.run_id.clone(),
         slots: 0,
     };
     let welcome = probe(&cc, &me, Duration::from_secs_f64(a.wait.max(0.0)))?;
-    let dir = a
-        .dir
-        .clone()
-        .unwrap_or_else(|| std::env::temp_dir().join(format!("fgrl-host-{}-{host:016x}", welcome.run_id)));
+    let dir = a.dir.clone().unwrap_or_else(|| {
+        std::env::temp_dir().join(format!("fgrl-host-{}-{host:016x}", welcome.run_id))
+    });
     std::fs::create_dir_all(&dir).with_context(|| dir.display().to_string())?;
     let config_path = dir.join("config.toml");
-    std::fs::write(&config_path, &welcome.config_toml).with_context(|| config_path.display().to_string())?;
+    std::fs::write(&config_path, &welcome.config_toml)
+        .with_context(|| config_path.display().to_string())?;
     let mut set = a.set.clone();
     if let Some(n) = a.sims {
         set.push(format!("processes.sim.count={n}"));

@@ -302,7 +302,10 @@ impl<R> Dispatcher<R> {
         };
         let eps = shape.episodes_per_set;
         loop {
-            let requeued = self.state.iter().position(|s| matches!(s, PartState::Queued));
+            let requeued = self
+                .state
+                .iter()
+                .position(|s| matches!(s, PartState::Queued));
             if requeued.is_none() && (self.next_set >= shape.num_sets && !self.parts.is_empty()) {
                 break;
             }
@@ -315,7 +318,9 @@ impl<R> Dispatcher<R> {
                 .hosts
                 .iter()
                 .filter(|(_, h)| h.in_flight.len() < self.max_in_flight)
-                .max_by_key(|(&id, h)| (free(h), -(h.in_flight.len() as i64), std::cmp::Reverse(id)))
+                .max_by_key(|(&id, h)| {
+                    (free(h), -(h.in_flight.len() as i64), std::cmp::Reverse(id))
+                })
                 .map(|(&id, h)| (id, h.slots));
             let Some((host, slots)) = best else { break };
             let part = match requeued {
@@ -371,7 +376,11 @@ mod tests {
     /// index in the whole batch (so job order is checkable).
     fn results(d: &Dispatcher<usize>, part: usize) -> Vec<usize> {
         let p = d.parts()[part];
-        let start = if p.lead_eval > 0 { 0 } else { d.shape.unwrap().lead_eval };
+        let start = if p.lead_eval > 0 {
+            0
+        } else {
+            d.shape.unwrap().lead_eval
+        };
         let eps = d.shape.unwrap().episodes_per_set;
         let first_job = start + p.first_set * eps;
         (first_job..first_job + p.jobs(eps)).collect()
@@ -397,14 +406,37 @@ mod tests {
         assert!(d.start(shape(3, 20, 2)).is_empty(), "no host yet");
         // Host 1: 8 slots; the first part carries the 3 evaluation episodes.
         assert_eq!(sends(&d.join(1, 8, t0)), vec![(1, 0), (1, 1)]);
-        assert_eq!(d.parts()[0], Part { index: 0, lead_eval: 3, first_set: 0, num_sets: 3 });
-        assert_eq!(d.parts()[1], Part { index: 1, lead_eval: 0, first_set: 3, num_sets: 4 });
+        assert_eq!(
+            d.parts()[0],
+            Part {
+                index: 0,
+                lead_eval: 3,
+                first_set: 0,
+                num_sets: 3
+            }
+        );
+        assert_eq!(
+            d.parts()[1],
+            Part {
+                index: 1,
+                lead_eval: 0,
+                first_set: 3,
+                num_sets: 4
+            }
+        );
         // Host 2 has twice the slots: twice the sets per part.
         assert_eq!(sends(&d.join(2, 16, t0)), vec![(2, 2), (2, 3)]);
         assert_eq!((d.parts()[2].first_set, d.parts()[2].num_sets), (7, 8));
-        assert_eq!((d.parts()[3].first_set, d.parts()[3].num_sets), (15, 5), "the rest");
+        assert_eq!(
+            (d.parts()[3].first_set, d.parts()[3].num_sets),
+            (15, 5),
+            "the rest"
+        );
         for (h, p) in [(2, 3), (1, 1), (2, 2)] {
-            assert!(sends(&finish(&mut d, h, p, t0)).is_empty(), "nothing left to cut");
+            assert!(
+                sends(&finish(&mut d, h, p, t0)).is_empty(),
+                "nothing left to cut"
+            );
         }
         assert!(!d.finished());
         finish(&mut d, 1, 0, t0);
@@ -434,7 +466,11 @@ mod tests {
             finish(&mut d, 2, p, t0);
         }
         assert_eq!(d.hosts[&1].in_flight, vec![0, 2]);
-        assert_eq!(by_host[&2], 10 - 2 - 2, "every part but host 1's two and its first two");
+        assert_eq!(
+            by_host[&2],
+            10 - 2 - 2,
+            "every part but host 1's two and its first two"
+        );
         finish(&mut d, 1, 0, t0);
         finish(&mut d, 1, 2, t0);
         assert_eq!(d.take_results().unwrap(), (0..40).collect::<Vec<_>>());
@@ -483,7 +519,9 @@ mod tests {
         d.heard(2, t0 + Duration::from_secs(4));
         assert!(d.tick(t0 + Duration::from_secs(4)).is_empty());
         let cmds = d.tick(t0 + Duration::from_secs(6));
-        assert!(matches!(&cmds[0], Command::Lost { host: 1, requeued, .. } if requeued == &vec![0]));
+        assert!(
+            matches!(&cmds[0], Command::Lost { host: 1, requeued, .. } if requeued == &vec![0])
+        );
         assert!(sends(&cmds).is_empty(), "host 2 still holds part 1");
         assert_eq!(d.hosts(), vec![2]);
         assert_eq!(sends(&finish(&mut d, 2, 1, t0)), vec![(2, 0)]);
@@ -497,11 +535,19 @@ mod tests {
         d.start(shape(0, 6, 1));
         assert_eq!(sends(&d.join(2, 2, t0)), vec![(2, 2), (2, 3)]);
         assert_eq!(d.parts()[2].num_sets, 2);
-        assert!(d.done(2, 2, vec![1], t0).unwrap_err().contains("expected 2"));
-        assert!(d.done(2, 9, vec![1], t0).unwrap_err().contains("unknown part"));
+        assert!(d
+            .done(2, 2, vec![1], t0)
+            .unwrap_err()
+            .contains("expected 2"));
+        assert!(d
+            .done(2, 9, vec![1], t0)
+            .unwrap_err()
+            .contains("unknown part"));
         // Joining again (a restarted host process keeps no parts).
         let cmds = d.join(1, 1, t0);
-        assert!(matches!(&cmds[0], Command::Lost { host: 1, requeued, .. } if requeued == &vec![0, 1]));
+        assert!(
+            matches!(&cmds[0], Command::Lost { host: 1, requeued, .. } if requeued == &vec![0, 1])
+        );
         assert_eq!(sends(&cmds), vec![(1, 0), (1, 1)]);
     }
 

@@ -28,7 +28,9 @@ use zenoh::qos::CongestionControl;
 use zenoh::sample::SampleKind;
 use zenoh::{Session, Wait};
 
-use super::wire::{self, Hello, JoinReply, PartMsg, PartOutcome, PartParams, ReturnsMsg, WireReturn};
+use super::wire::{
+    self, Hello, JoinReply, PartMsg, PartOutcome, PartParams, ReturnsMsg, WireReturn,
+};
 use super::{net, ClusterConfig, ClusterError};
 use crate::config::RunConfig;
 use crate::processes::ProcessGraph;
@@ -75,45 +77,52 @@ pub struct Welcome {
     pub config_toml: String,
 }
 
-/// Asks the trainer once per [`net::JOIN_QUERY_TIMEOUT`] until it answers
-/// or `wait` has passed; a refusal is an error naming what differed.
+/// One join request: the trainer's welcome, `None` when no trainer
+/// answered within [`net::JOIN_QUERY_TIMEOUT`] (none is there, or the link
+/// is still being set up), or the refusal, naming what differed.
+fn ask_once(
+    session: &Session,
+    me: &HostIdentity,
+    ready: bool,
+) -> Result<Option<Welcome>, ClusterError> {
+    let replies = session
+        .get(wire::JOIN_KEY)
+        .payload(wire::encode(&me.hello(ready)))
+        .timeout(net::JOIN_QUERY_TIMEOUT)
+        .wait()
+        .map_err(|e| ClusterError::Net(format!("join request: {e}")))?;
+    while let Ok(reply) = replies.recv() {
+        let Ok(sample) = reply.result() else { continue };
+        return match wire::decode::<JoinReply>(&sample.payload().to_bytes()) {
+            Ok(JoinReply::Welcome {
+                run_id,
+                trainer_session,
+                config_toml,
+            }) => Ok(Some(Welcome {
+                run_id,
+                trainer_session,
+                config_toml,
+            })),
+            Ok(JoinReply::Refused { reason }) => Err(ClusterError::Refused(reason)),
+            Err(e) => Err(ClusterError::Protocol(e)),
+        };
+    }
+    Ok(None)
+}
+
+/// Asks until a trainer answers or `wait` has passed.
 fn ask_to_join(
     session: &Session,
     me: &HostIdentity,
     ready: bool,
     wait: Duration,
-    stop: &dyn Fn() -> bool,
 ) -> Result<Welcome, ClusterError> {
     let t0 = Instant::now();
     let mut said = Instant::now();
     loop {
-        let replies = session
-            .get(wire::JOIN_KEY)
-            .payload(wire::encode(&me.hello(ready)))
-            .timeout(net::JOIN_QUERY_TIMEOUT)
-            .wait()
-            .map_err(|e| ClusterError::Net(format!("join request: {e}")))?;
         let asked = Instant::now();
-        while let Ok(reply) = replies.recv() {
-            let Ok(sample) = reply.result() else { continue };
-            match wire::decode::<JoinReply>(&sample.payload().to_bytes()) {
-                Ok(JoinReply::Welcome {
-                    run_id,
-                    trainer_session,
-                    config_toml,
-                }) => {
-                    return Ok(Welcome {
-                        run_id,
-                        trainer_session,
-                        config_toml,
-                    })
-                }
-                Ok(JoinReply::Refused { reason }) => return Err(ClusterError::Refused(reason)),
-                Err(e) => return Err(ClusterError::Protocol(e)),
-            }
-        }
-        if stop() {
-            return Err(ClusterError::Stopped);
+        if let Some(w) = ask_once(session, me, ready)? {
+            return Ok(w);
         }
         if t0.elapsed() > wait {
             return Err(ClusterError::NoTrainer(format!(
@@ -125,16 +134,19 @@ fn ask_to_join(
             eprintln!("fgrl host: waiting for the trainer to answer");
             said = Instant::now();
         }
-        // No route yet (the link is still being set up): try again shortly.
         std::thread::sleep(Duration::from_millis(200).saturating_sub(asked.elapsed()));
     }
 }
 
 /// `fgrl host`'s first step: is this host admitted, and what does the run
 /// run? Waits up to `wait` for a trainer to answer.
-pub fn probe(cfg: &ClusterConfig, me: &HostIdentity, wait: Duration) -> Result<Welcome, ClusterError> {
+pub fn probe(
+    cfg: &ClusterConfig,
+    me: &HostIdentity,
+    wait: Duration,
+) -> Result<Welcome, ClusterError> {
     let session = net::host_session(cfg)?;
-    let r = ask_to_join(&session, me, false, wait, &|| false);
+    let r = ask_to_join(&session, me, false, wait);
     session.close().wait().ok();
     r
 }
@@ -169,8 +181,10 @@ struct RecipeCache {
 /// Serves parts until the trainer says the run is over (Ok) or a signal
 /// stops it ([`ClusterError::Stopped`]).
 pub fn serve(plan: WorkerPlan) -> Result<(), ClusterError> {
-    let (_, policy) = crate::train::build_parts(&plan.config).map_err(|e| ClusterError::Host(e.to_string()))?;
-    let graph = ProcessGraph::from_config(&plan.config).map_err(|e| ClusterError::Host(e.to_string()))?;
+    let (_, policy) =
+        crate::train::build_parts(&plan.config).map_err(|e| ClusterError::Host(e.to_string()))?;
+    let graph =
+        ProcessGraph::from_config(&plan.config).map_err(|e| ClusterError::Host(e.to_string()))?;
     let node = RunNode::open(&plan.local_run_id, "trainer")?;
     let mut runner = IpcRunner::connect(
         node,
@@ -186,12 +200,14 @@ pub fn serve(plan: WorkerPlan) -> Result<(), ClusterError> {
     let part_tx = tx.clone();
     let _parts = session
         .declare_subscriber(wire::part_key(&run, plan.me.host))
-        .callback(move |s| match wire::decode::<PartMsg>(&s.payload().to_bytes()) {
-            Ok(m) => {
-                part_tx.send(Incoming::Part(Box::new(m))).ok();
-            }
-            Err(e) => tracing::warn!(error = %e, "undecodable part"),
-        })
+        .callback(
+            move |s| match wire::decode::<PartMsg>(&s.payload().to_bytes()) {
+                Ok(m) => {
+                    part_tx.send(Incoming::Part(Box::new(m))).ok();
+                }
+                Err(e) => tracing::warn!(error = %e, "undecodable part"),
+            },
+        )
         .wait()
         .map_err(|e| net_err("parts", e))?;
     let gone_tx = tx.clone();
@@ -229,7 +245,12 @@ pub fn serve(plan: WorkerPlan) -> Result<(), ClusterError> {
     r
 }
 
-fn beat_thread(session: Session, run: String, host: u64, on: Arc<AtomicBool>) -> std::thread::JoinHandle<()> {
+fn beat_thread(
+    session: Session,
+    run: String,
+    host: u64,
+    on: Arc<AtomicBool>,
+) -> std::thread::JoinHandle<()> {
     std::thread::spawn(move || {
         let key = wire::beat_key(&run);
         let msg = wire::encode(&wire::Beat { host });
@@ -254,15 +275,25 @@ fn serve_loop(
     rx: &mpsc::Receiver<Incoming>,
     runner: &mut IpcRunner,
 ) -> Result<(), ClusterError> {
-    let stop = || SignalHandler::termination_requested();
-    let forever = Duration::from_secs(u64::MAX / 4);
-    let mut trainer = ask_to_join(session, me, true, forever, &stop)?.trainer_session;
-    eprintln!("fgrl host: {} joined run {run}", me.name);
+    // The trainer process this host is joined to (none: joining).
+    let mut trainer: Option<u64> = None;
     let mut cache: Option<RecipeCache> = None;
     let mut local_session = random_id();
+    let mut joined_once = false;
     loop {
-        if stop() {
+        if SignalHandler::termination_requested() {
             return Err(ClusterError::Stopped);
+        }
+        if trainer.is_none() {
+            if let Some(w) = ask_once(session, me, true)? {
+                eprintln!(
+                    "fgrl host: {} joined run {run}{}",
+                    me.name,
+                    if joined_once { " again" } else { "" }
+                );
+                trainer = Some(w.trainer_session);
+                joined_once = true;
+            }
         }
         match rx.recv_timeout(Duration::from_millis(250)) {
             Ok(Incoming::Bye) => {
@@ -270,12 +301,12 @@ fn serve_loop(
                 return Ok(());
             }
             Ok(Incoming::TrainerGone) => {
-                eprintln!("fgrl host: the trainer went away; joining it again when it is back");
+                if trainer.take().is_some() {
+                    eprintln!("fgrl host: the trainer went away; joining it again when it is back");
+                }
                 cache = None;
-                trainer = ask_to_join(session, me, true, forever, &stop)?.trainer_session;
-                eprintln!("fgrl host: {} joined run {run} again", me.name);
             }
-            Ok(Incoming::Part(m)) if m.trainer_session == trainer => {
+            Ok(Incoming::Part(m)) if Some(m.trainer_session) == trainer => {
                 let recv = wire::unix_ns();
                 local_session = local_session.wrapping_add(1);
                 let outcome = run_part(&m, &mut cache, runner, local_session)?;
@@ -307,7 +338,10 @@ fn serve_loop(
 /// The part's parameter sets (the leading evaluation's means first), from
 /// the message or rebuilt from the recipe; `Err` with the outcome to send
 /// when they cannot be had.
-fn part_sets(m: &PartMsg, cache: &mut Option<RecipeCache>) -> Result<Vec<Vec<Vec<f32>>>, PartOutcome> {
+fn part_sets(
+    m: &PartMsg,
+    cache: &mut Option<RecipeCache>,
+) -> Result<Vec<Vec<Vec<f32>>>, PartOutcome> {
     let (first, n) = (m.first_set as usize, m.num_sets as usize);
     match &m.params {
         PartParams::Explicit { sets } => Ok(sets.clone()),

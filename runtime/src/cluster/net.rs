@@ -28,7 +28,11 @@ fn base(cfg: &ClusterConfig) -> Result<Config, ClusterError> {
     let lease = (cfg.host_timeout * 1000.0).clamp(1000.0, 600_000.0) as u64;
     set(&mut c, "transport/link/tx/lease", &lease.to_string())?;
     if let Some(ca) = &cfg.tls_root_ca {
-        set(&mut c, "transport/link/tls/root_ca_certificate", &quoted(ca))?;
+        set(
+            &mut c,
+            "transport/link/tls/root_ca_certificate",
+            &quoted(ca),
+        )?;
     }
     Ok(c)
 }
@@ -36,11 +40,23 @@ fn base(cfg: &ClusterConfig) -> Result<Config, ClusterError> {
 /// The trainer's session, listening on `cfg.listen` only.
 pub fn trainer_session(cfg: &ClusterConfig) -> Result<Session, ClusterError> {
     let mut c = base(cfg)?;
-    set(&mut c, "listen/endpoints", &format!("[{}]", quoted(&cfg.listen)))?;
+    set(
+        &mut c,
+        "listen/endpoints",
+        &format!("[{}]", quoted(&cfg.listen)),
+    )?;
     set(&mut c, "connect/endpoints", "[]")?;
     if let (Some(cert), Some(key)) = (&cfg.tls_cert, &cfg.tls_key) {
-        set(&mut c, "transport/link/tls/listen_certificate", &quoted(cert))?;
-        set(&mut c, "transport/link/tls/listen_private_key", &quoted(key))?;
+        set(
+            &mut c,
+            "transport/link/tls/listen_certificate",
+            &quoted(cert),
+        )?;
+        set(
+            &mut c,
+            "transport/link/tls/listen_private_key",
+            &quoted(key),
+        )?;
     }
     zenoh::open(c)
         .wait()
@@ -52,15 +68,34 @@ pub fn trainer_session(cfg: &ClusterConfig) -> Result<Session, ClusterError> {
 pub fn host_session(cfg: &ClusterConfig) -> Result<Session, ClusterError> {
     let mut c = base(cfg)?;
     set(&mut c, "listen/endpoints", "[]")?;
-    set(&mut c, "connect/endpoints", &format!("[{}]", quoted(&cfg.connect)))?;
-    set(&mut c, "connect/timeout_ms", "0")?;
+    set(
+        &mut c,
+        "connect/endpoints",
+        &format!("[{}]", quoted(&cfg.connect)),
+    )?;
+    // No timeout (-1) and no exit on failure: the session opens at once and
+    // connects in the background, retrying; zenoh also reconnects to a
+    // configured endpoint whose link closed (a trainer killed and started
+    // again). A timeout of 0 would try once and never again.
+    set(&mut c, "connect/timeout_ms", "-1")?;
     set(&mut c, "connect/exit_on_failure", "false")?;
-    set(&mut c, "connect/retry/period_init_ms", "200")?;
-    set(&mut c, "connect/retry/period_max_ms", "2000")?;
+    set(
+        &mut c,
+        "connect/retry",
+        "{period_init_ms: 200, period_max_ms: 2000, period_increase_factor: 2}",
+    )?;
     if let (Some(cert), Some(key)) = (&cfg.tls_cert, &cfg.tls_key) {
         // Mutual TLS when the host has a certificate of its own.
-        set(&mut c, "transport/link/tls/connect_certificate", &quoted(cert))?;
-        set(&mut c, "transport/link/tls/connect_private_key", &quoted(key))?;
+        set(
+            &mut c,
+            "transport/link/tls/connect_certificate",
+            &quoted(cert),
+        )?;
+        set(
+            &mut c,
+            "transport/link/tls/connect_private_key",
+            &quoted(key),
+        )?;
     }
     zenoh::open(c)
         .wait()

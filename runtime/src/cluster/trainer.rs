@@ -17,11 +17,14 @@ use std::time::{Duration, Instant};
 use fgrl_ipc::client::stats_from_wire;
 use fgrl_ipc::profiler::{Hop, Profiler};
 use fgrl_trainer::{PopulationTrainer, SamplingRecipe};
+use zenoh::qos::CongestionControl;
 use zenoh::sample::SampleKind;
 use zenoh::{Session, Wait};
 
 use super::dispatch::{BatchShape, Command, Dispatcher, HostId};
-use super::wire::{self, Admission, Hello, JoinReply, PartMsg, PartOutcome, PartParams, ReturnsMsg, WireReturn};
+use super::wire::{
+    self, Admission, Hello, JoinReply, PartMsg, PartOutcome, PartParams, ReturnsMsg, WireReturn,
+};
 use super::{net, ClusterConfig, ClusterError};
 use crate::rollout::EpisodeResult;
 use crate::train::{BatchPhase, EpisodeBatch, EpisodeRunner, TrainError};
@@ -37,7 +40,11 @@ const EXPLICIT_BYTES_PER_VALUE: usize = 5;
 pub const TRAFFIC_FILE: &str = "cluster.jsonl";
 
 enum Event {
-    Joined { host: HostId, slots: usize, name: String },
+    Joined {
+        host: HostId,
+        slots: usize,
+        name: String,
+    },
     Gone(HostId),
     Beat(HostId),
     Returns(Box<ReturnsMsg>, usize),
@@ -273,7 +280,9 @@ impl ClusterRunner {
         lead: Option<&EpisodeBatch>,
     ) -> Result<Vec<EpisodeResult>, ClusterError> {
         self.batch += 1;
-        if batch.phase == BatchPhase::Train && batch.generation.is_multiple_of(self.checkpoint_every) {
+        if batch.phase == BatchPhase::Train
+            && batch.generation.is_multiple_of(self.checkpoint_every)
+        {
             self.prof.write();
         }
         let shape = BatchShape {
@@ -294,7 +303,9 @@ impl ClusterRunner {
                 .as_ref()
                 .is_some_and(|r| r.generation == batch.generation)
             && lead.is_none_or(|e| {
-                self.recipe.as_ref().is_some_and(|r| r.means() == e.param_sets[0])
+                self.recipe
+                    .as_ref()
+                    .is_some_and(|r| r.means() == e.param_sets[0])
             });
         let started = Instant::now();
         let cmds = self.dispatcher.start(shape);
@@ -335,7 +346,9 @@ impl ClusterRunner {
             let mut all = cmds;
             all.extend(self.dispatcher.tick(Instant::now()));
             self.execute(all, batch, lead, recipe_ok)?;
-            if self.dispatcher.hosts().is_empty() && waiting_said.elapsed() > Duration::from_secs(10) {
+            if self.dispatcher.hosts().is_empty()
+                && waiting_said.elapsed() > Duration::from_secs(10)
+            {
                 eprintln!(
                     "fgrl cluster: generation {} waits for a worker host (`fgrl host --connect ...`)",
                     batch.generation
@@ -373,7 +386,13 @@ impl ClusterRunner {
                         info.name, batch.generation
                     );
                     let slots = info.slots;
-                    self.hosts.insert(host, HostInfo { recipe_of: None, ..info });
+                    self.hosts.insert(
+                        host,
+                        HostInfo {
+                            recipe_of: None,
+                            ..info
+                        },
+                    );
                     self.dispatcher.join(host, slots, now)
                 }
                 None => {
@@ -394,9 +413,11 @@ impl ClusterRunner {
                     PartOutcome::Done(results) => {
                         let g = batch.generation;
                         let (sent, got) = (m.part_sent_unix_ns, m.recv_unix_ns);
-                        self.prof.record(Hop::ParamsToHost, sent, got.max(sent), 0, g);
+                        self.prof
+                            .record(Hop::ParamsToHost, sent, got.max(sent), 0, g);
                         let sent = m.sent_unix_ns;
-                        self.prof.record(Hop::ReturnsFromHost, sent, recv.max(sent), 0, g);
+                        self.prof
+                            .record(Hop::ReturnsFromHost, sent, recv.max(sent), 0, g);
                         match self.dispatcher.done(m.host, part, results, now) {
                             Ok(cmds) => {
                                 if let Some(h) = self.hosts.get_mut(&m.host) {
@@ -460,11 +481,19 @@ impl ClusterRunner {
                     let bytes = wire::encode(&msg);
                     if let Some(h) = self.hosts.get_mut(&host) {
                         h.bytes_out += bytes.len() as u64;
-                        if let PartParams::Recipe { recipe: Some(_), .. } = &msg.params {
+                        if let PartParams::Recipe {
+                            recipe: Some(_), ..
+                        } = &msg.params
+                        {
                             h.recipe_of = Some(batch.generation);
                         }
                     }
-                    if let Err(e) = self.session.put(wire::part_key(&self.run_id, host), bytes).wait() {
+                    if let Err(e) = self
+                        .session
+                        .put(wire::part_key(&self.run_id, host), bytes)
+                        .congestion_control(CongestionControl::Block)
+                        .wait()
+                    {
                         // The host will be lost by its presence or its silence.
                         tracing::warn!(error = %e, "sending a part failed");
                     }
@@ -493,7 +522,10 @@ impl ClusterRunner {
         // The recipe costs about 2n numbers once per host and generation, a
         // set n: a host given fewer sets than that gets them as they are.
         let has = info.and_then(|h| h.recipe_of) == Some(batch.generation);
-        let values: usize = sets.iter().map(|s| s.iter().map(Vec::len).sum::<usize>()).sum();
+        let values: usize = sets
+            .iter()
+            .map(|s| s.iter().map(Vec::len).sum::<usize>())
+            .sum();
         let cheaper = has || values * EXPLICIT_BYTES_PER_VALUE > self.recipe_bytes;
         let params = if recipe_ok && cheaper && !info.is_some_and(|h| h.explicit) {
             PartParams::Recipe {
@@ -571,7 +603,11 @@ impl EpisodeRunner for ClusterRunner {
         self.prof.write();
         // The hosts stop with the run (a host that misses this waits for a
         // trainer of the run that never comes; its operator stops it).
-        if let Err(e) = self.session.put(wire::bye_key(&self.run_id), Vec::<u8>::new()).wait() {
+        if let Err(e) = self
+            .session
+            .put(wire::bye_key(&self.run_id), Vec::<u8>::new())
+            .wait()
+        {
             tracing::warn!(error = %e, "could not tell the hosts that the run is over");
         }
         std::thread::sleep(Duration::from_millis(200));

@@ -56,7 +56,10 @@ mod tests {
             // The recipe survives a state round trip with the pending candidates.
             let back = CmaEs::from_state(es.state()).unwrap();
             assert_eq!(back.sampling_recipe(), Some(recipe));
-            let f: Vec<f64> = asked.iter().map(|x| x.iter().map(|v| v * v).sum()).collect();
+            let f: Vec<f64> = asked
+                .iter()
+                .map(|x| x.iter().map(|v| v * v).sum())
+                .collect();
             es.tell(&f).unwrap();
             assert!(es.sampling_recipe().is_none());
         }
