@@ -38,15 +38,17 @@ fn endpoint(port: u16) -> String {
     format!("tcp/127.0.0.1:{port}")
 }
 
-/// A small clustering FGNN run.
-fn clustering(seed: u64, generations: u64) -> Vec<String> {
+/// A small clustering FGNN run; hosts rebuild the candidates from the
+/// generation's recipe.
+fn clustering(seed: u64, generations: u64, population: usize) -> Vec<String> {
     vec![
         format!("run.generations={generations}"),
-        "optimizer.population=8".into(),
+        format!("optimizer.population={population}"),
         "run.episodes_per_candidate=2".into(),
         "run.eval_episodes=6".into(),
         "run.threads=1".into(),
         format!("run.seed={seed}"),
+        "cluster.send=\"recipe\"".into(),
     ]
 }
 
@@ -176,23 +178,41 @@ fn wait_rows(dir: &Path, rows: usize, secs: u64) {
     }
 }
 
-/// Per host name, the parts it finished per generation (the trainer's
-/// `profile/cluster.jsonl`).
-fn parts_by_host(run: &Path) -> Vec<(u64, String, u64)> {
+/// One host's line in a batch of the trainer's `profile/cluster.jsonl`.
+#[derive(Debug)]
+struct HostBatch {
+    generation: u64,
+    train: bool,
+    name: String,
+    parts: u64,
+    recipe_parts: u64,
+}
+
+fn host_batches(run: &Path) -> Vec<HostBatch> {
     let text = std::fs::read_to_string(run.join("profile/cluster.jsonl")).unwrap();
     let mut out = Vec::new();
     for line in text.lines() {
         let v: serde_json::Value = serde_json::from_str(line).unwrap();
-        let g = v["generation"].as_u64().unwrap();
         for h in v["hosts"].as_array().unwrap() {
-            out.push((
-                g,
-                h["name"].as_str().unwrap().to_string(),
-                h["parts"].as_u64().unwrap(),
-            ));
+            out.push(HostBatch {
+                generation: v["generation"].as_u64().unwrap(),
+                train: v["phase"] == "train",
+                name: h["name"].as_str().unwrap().to_string(),
+                parts: h["parts"].as_u64().unwrap(),
+                recipe_parts: h["recipe_parts"].as_u64().unwrap(),
+            });
         }
     }
     out
+}
+
+/// The parts the trainer said it runs again after losing host `name`.
+fn requeued_after_losing(trainer_stderr: &str, name: &str) -> Option<usize> {
+    let line = trainer_stderr
+        .lines()
+        .find(|l| l.contains(&format!("lost host {name} ")))?;
+    let (_, rest) = line.split_once("; ")?;
+    rest.split(' ').next()?.parse().ok()
 }
 
 /// A killed host's shared memory, removed as `fgrl launch` would.
@@ -215,7 +235,7 @@ fn two_hosts_train_clustering_like_train() {
     let tmp = tempfile::tempdir().unwrap();
     let d = |n: &str| tmp.path().join(n);
     let cfg = config("clustering/fgnn.toml");
-    let sets = clustering(5, 3);
+    let sets = clustering(5, 3, 8);
     train(&cfg, &sets, &d("train"));
     let port = free_port();
     let t = trainer(&cfg, &sets, port, &d("cluster"));
@@ -228,13 +248,21 @@ fn two_hosts_train_clustering_like_train() {
     let f = figures(&d("cluster"));
     assert_eq!(f.len(), 4, "header + 3 generations");
     assert_eq!(f, figures(&d("train")), "cluster and train differ");
-    // Both hosts ran episodes.
-    let parts = parts_by_host(&d("cluster"));
+    // Both hosts ran episodes, of candidates they rebuilt from the recipe.
+    let batches = host_batches(&d("cluster"));
     for name in ["a", "b"] {
         assert!(
-            parts.iter().any(|(_, n, p)| n == name && *p > 0),
-            "host {name} ran nothing: {parts:?}"
+            batches.iter().any(|b| b.name == name && b.parts > 0),
+            "host {name} ran nothing: {batches:?}"
         );
+    }
+    for g in 0..3 {
+        let recipe: u64 = batches
+            .iter()
+            .filter(|b| b.generation == g && b.train)
+            .map(|b| b.recipe_parts)
+            .sum();
+        assert!(recipe > 0, "generation {g}: no part by recipe: {batches:?}");
     }
     for h in ["host-a", "host-b"] {
         let id = std::fs::read_to_string(d(h).join("local-run-id")).unwrap();
@@ -282,7 +310,7 @@ fn a_wrong_token_is_refused_and_named() {
     let d = |n: &str| tmp.path().join(n);
     let cfg = config("clustering/fgnn.toml");
     let port = free_port();
-    let mut t = trainer(&cfg, &clustering(1, 2), port, &d("cluster"));
+    let mut t = trainer(&cfg, &clustering(1, 2, 8), port, &d("cluster"));
     let o = finish(
         host(port, "not-the-token", "intruder", &d("host")),
         60,
@@ -310,18 +338,19 @@ fn a_host_killed_mid_run_leaves_the_figures_unchanged() {
     let tmp = tempfile::tempdir().unwrap();
     let d = |n: &str| tmp.path().join(n);
     let cfg = config("clustering/fgnn.toml");
-    let sets = clustering(7, 6);
+    let sets = clustering(7, 30, 16);
     train(&cfg, &sets, &d("train"));
     let port = free_port();
     let t = trainer(&cfg, &sets, port, &d("cluster"));
     let a = host(port, TOKEN, "a", &d("host-a"));
     let b = host(port, TOKEN, "b", &d("host-b"));
-    wait_rows(&d("cluster"), 2, 240);
+    wait_rows(&d("cluster"), 3, 240);
     // Host a, its worker, policy and simulator, all at once.
     kill_group(&a);
     let _ = finish(a, 30, "killed host a");
     clean_killed_host(&d("host-a"));
     let o = finish(t, 240, "trainer");
+    let err = String::from_utf8_lossy(&o.stderr).to_string();
     ok(o, "trainer");
     ok(finish(b, 60, "host b"), "host b");
     assert_eq!(
@@ -329,18 +358,22 @@ fn a_host_killed_mid_run_leaves_the_figures_unchanged() {
         figures(&d("train")),
         "cluster and train differ"
     );
-    // Host b ran the generations after the loss alone.
-    let parts = parts_by_host(&d("cluster"));
-    let last = parts.iter().map(|(g, _, _)| *g).max().unwrap();
+    // Killed mid-generation: parts it held ran again on b.
+    let requeued = requeued_after_losing(&err, "a");
+    assert!(requeued.is_some_and(|n| n > 0), "{requeued:?}\n{err}");
+    let batches = host_batches(&d("cluster"));
+    let last = batches.iter().map(|b| b.generation).max().unwrap();
     assert!(
-        parts
+        batches
             .iter()
-            .any(|(g, n, p)| *g == last && n == "b" && *p > 0),
-        "{parts:?}"
+            .any(|b| b.generation == last && b.name == "b" && b.parts > 0),
+        "{batches:?}"
     );
     assert!(
-        !parts.iter().any(|(g, n, _)| *g == last && n == "a"),
-        "{parts:?}"
+        !batches
+            .iter()
+            .any(|b| b.generation == last && b.name == "a"),
+        "{batches:?}"
     );
 }
 
@@ -349,12 +382,12 @@ fn a_host_joining_late_takes_parts_with_the_figures_unchanged() {
     let tmp = tempfile::tempdir().unwrap();
     let d = |n: &str| tmp.path().join(n);
     let cfg = config("clustering/fgnn.toml");
-    let sets = clustering(9, 6);
+    let sets = clustering(9, 40, 16);
     train(&cfg, &sets, &d("train"));
     let port = free_port();
     let t = trainer(&cfg, &sets, port, &d("cluster"));
     let a = host(port, TOKEN, "a", &d("host-a"));
-    wait_rows(&d("cluster"), 2, 240);
+    wait_rows(&d("cluster"), 3, 240);
     let b = host(port, TOKEN, "b", &d("host-b"));
     ok(finish(t, 240, "trainer"), "trainer");
     ok(finish(a, 60, "host a"), "host a");
@@ -364,19 +397,19 @@ fn a_host_joining_late_takes_parts_with_the_figures_unchanged() {
         figures(&d("train")),
         "cluster and train differ"
     );
-    let parts = parts_by_host(&d("cluster"));
-    let first_b = parts
+    let batches = host_batches(&d("cluster"));
+    let first_b = batches
         .iter()
-        .filter(|(_, n, _)| n == "b")
-        .map(|(g, _, _)| *g)
+        .filter(|b| b.name == "b")
+        .map(|b| b.generation)
         .min();
     assert!(
-        first_b.is_some_and(|g| g >= 2),
-        "b was there from the start: {parts:?}"
+        first_b.is_some_and(|g| g >= 3),
+        "b was there from the start: {batches:?}"
     );
     assert!(
-        parts.iter().any(|(_, n, p)| n == "b" && *p > 0),
-        "b ran nothing: {parts:?}"
+        batches.iter().any(|b| b.name == "b" && b.parts > 0),
+        "b ran nothing: {batches:?}"
     );
 }
 
@@ -385,20 +418,29 @@ fn a_trainer_killed_and_resumed_is_rejoined_and_every_generation_appears_once() 
     let tmp = tempfile::tempdir().unwrap();
     let d = |n: &str| tmp.path().join(n);
     let cfg = config("clustering/fgnn.toml");
-    let sets = clustering(11, 6);
+    let sets = clustering(11, 30, 16);
     train(&cfg, &sets, &d("train"));
     let port = free_port();
     let t = trainer(&cfg, &sets, port, &d("cluster"));
     let a = host(port, TOKEN, "a", &d("host-a"));
     let b = host(port, TOKEN, "b", &d("host-b"));
-    wait_rows(&d("cluster"), 2, 240);
+    wait_rows(&d("cluster"), 3, 240);
     kill_group(&t);
     let _ = finish(t, 30, "killed trainer");
+    let killed_at = figures(&d("cluster")).len() - 1;
+    assert!(killed_at < 30, "the run was over before the kill");
     let t = resume_trainer(port, &d("cluster"));
     ok(finish(t, 240, "resumed trainer"), "resumed trainer");
-    ok(finish(a, 60, "host a"), "host a");
-    ok(finish(b, 60, "host b"), "host b");
+    for (h, name) in [(a, "a"), (b, "b")] {
+        let o = finish(h, 60, name);
+        let err = String::from_utf8_lossy(&o.stderr).to_string();
+        ok(o, name);
+        assert!(
+            err.contains("joined run") && err.contains(" again"),
+            "host {name}: {err}"
+        );
+    }
     let f = figures(&d("cluster"));
-    assert_eq!(f.len(), 7, "header + 6 generations, each once: {f:?}");
+    assert_eq!(f.len(), 31, "header + 30 generations, each once: {f:?}");
     assert_eq!(f, figures(&d("train")), "cluster and train differ");
 }

@@ -58,6 +58,11 @@ pub struct ClusterConfig {
     /// Seconds after which a silent host (or link) counts as lost.
     #[serde(default = "default_timeout")]
     pub host_timeout: f64,
+    /// How a host gets a generation's candidates: `auto` (the recipe when
+    /// it is smaller than the host's parameter sets), `recipe` or
+    /// `explicit` (the figures are the same either way).
+    #[serde(default)]
+    pub send: SendParams,
     /// TLS: the certificate authority that signed the trainer's (and, for
     /// mutual TLS, the hosts') certificate.
     #[serde(default)]
@@ -68,6 +73,19 @@ pub struct ClusterConfig {
     /// TLS: this side's private key (PEM).
     #[serde(default)]
     pub tls_key: Option<String>,
+}
+
+/// How a host gets a generation's candidates (`[cluster] send`).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum SendParams {
+    /// The sampling recipe when it is smaller than the sets it stands for.
+    #[default]
+    Auto,
+    /// Always the recipe (when the optimiser has one).
+    Recipe,
+    /// Always the parameter sets.
+    Explicit,
 }
 
 fn default_listen() -> String {
@@ -84,6 +102,7 @@ impl Default for ClusterConfig {
             connect: default_listen(),
             token: None,
             host_timeout: default_timeout(),
+            send: SendParams::Auto,
             tls_root_ca: None,
             tls_cert: None,
             tls_key: None,

@@ -25,7 +25,7 @@ use super::dispatch::{BatchShape, Command, Dispatcher, HostId};
 use super::wire::{
     self, Admission, Hello, JoinReply, PartMsg, PartOutcome, PartParams, ReturnsMsg, WireReturn,
 };
-use super::{net, ClusterConfig, ClusterError};
+use super::{net, ClusterConfig, ClusterError, SendParams};
 use crate::rollout::EpisodeResult;
 use crate::train::{BatchPhase, EpisodeBatch, EpisodeRunner, TrainError};
 
@@ -62,6 +62,8 @@ struct HostInfo {
     bytes_out: u64,
     bytes_in: u64,
     parts: u64,
+    /// Parts sent with the generation's recipe instead of their sets.
+    recipe_parts: u64,
 }
 
 /// Runs batches on worker hosts joined over zenoh.
@@ -84,6 +86,7 @@ pub struct ClusterRunner {
     recipe: Option<SamplingRecipe>,
     /// Its size on the wire.
     recipe_bytes: usize,
+    send: SendParams,
     levels: usize,
     batch: u64,
     prof: Profiler,
@@ -263,6 +266,7 @@ impl ClusterRunner {
             lost: BTreeMap::new(),
             recipe: None,
             recipe_bytes: 0,
+            send: cfg.send,
             levels,
             batch: 0,
             prof: Profiler::new("trainer", 0, profile_dir),
@@ -294,6 +298,7 @@ impl ClusterRunner {
             h.bytes_in = 0;
             h.bytes_out = 0;
             h.parts = 0;
+            h.recipe_parts = 0;
         }
         // Rebuilt on the hosts only when the recipe is this generation's and
         // its means are the leading evaluation's parameters.
@@ -481,11 +486,11 @@ impl ClusterRunner {
                     let bytes = wire::encode(&msg);
                     if let Some(h) = self.hosts.get_mut(&host) {
                         h.bytes_out += bytes.len() as u64;
-                        if let PartParams::Recipe {
-                            recipe: Some(_), ..
-                        } = &msg.params
-                        {
-                            h.recipe_of = Some(batch.generation);
+                        if let PartParams::Recipe { recipe, .. } = &msg.params {
+                            h.recipe_parts += 1;
+                            if recipe.is_some() {
+                                h.recipe_of = Some(batch.generation);
+                            }
                         }
                     }
                     if let Err(e) = self
@@ -526,7 +531,11 @@ impl ClusterRunner {
             .iter()
             .map(|s| s.iter().map(Vec::len).sum::<usize>())
             .sum();
-        let cheaper = has || values * EXPLICIT_BYTES_PER_VALUE > self.recipe_bytes;
+        let cheaper = match self.send {
+            SendParams::Auto => has || values * EXPLICIT_BYTES_PER_VALUE > self.recipe_bytes,
+            SendParams::Recipe => true,
+            SendParams::Explicit => false,
+        };
         let params = if recipe_ok && cheaper && !info.is_some_and(|h| h.explicit) {
             PartParams::Recipe {
                 recipe: (!has).then(|| Box::new(self.recipe.clone().expect("recipe_ok"))),
@@ -564,6 +573,7 @@ impl ClusterRunner {
                     "name": h.name,
                     "slots": h.slots,
                     "parts": h.parts,
+                    "recipe_parts": h.recipe_parts,
                     "bytes_to_host": h.bytes_out,
                     "bytes_to_trainer": h.bytes_in,
                 })
