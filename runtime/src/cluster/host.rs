@@ -166,7 +166,8 @@ pub struct WorkerPlan {
 }
 
 enum Incoming {
-    Part(Box<PartMsg>),
+    /// A part, and when it arrived (wall clock, ns: the hop's end).
+    Part(Box<PartMsg>, u64),
     TrainerGone,
     Bye,
 }
@@ -203,7 +204,9 @@ pub fn serve(plan: WorkerPlan) -> Result<(), ClusterError> {
         .callback(
             move |s| match wire::decode::<PartMsg>(&s.payload().to_bytes()) {
                 Ok(m) => {
-                    part_tx.send(Incoming::Part(Box::new(m))).ok();
+                    part_tx
+                        .send(Incoming::Part(Box::new(m), wire::unix_ns()))
+                        .ok();
                 }
                 Err(e) => tracing::warn!(error = %e, "undecodable part"),
             },
@@ -306,8 +309,7 @@ fn serve_loop(
                 }
                 cache = None;
             }
-            Ok(Incoming::Part(m)) if Some(m.trainer_session) == trainer => {
-                let recv = wire::unix_ns();
+            Ok(Incoming::Part(m, recv)) if Some(m.trainer_session) == trainer => {
                 local_session = local_session.wrapping_add(1);
                 let outcome = run_part(&m, &mut cache, runner, local_session)?;
                 let back = ReturnsMsg {
@@ -326,7 +328,7 @@ fn serve_loop(
                     .wait()
                     .map_err(|e| ClusterError::Net(format!("sending returns: {e}")))?;
             }
-            Ok(Incoming::Part(_)) => {} // of an earlier trainer process
+            Ok(Incoming::Part(..)) => {} // of an earlier trainer process
             Err(mpsc::RecvTimeoutError::Timeout) => {}
             Err(mpsc::RecvTimeoutError::Disconnected) => {
                 return Err(ClusterError::Net("the zenoh session closed".into()))

@@ -47,7 +47,8 @@ enum Event {
     },
     Gone(HostId),
     Beat(HostId),
-    Returns(Box<ReturnsMsg>, usize),
+    /// Returns, their size, and when they arrived (wall clock, ns).
+    Returns(Box<ReturnsMsg>, usize, u64),
 }
 
 /// Per host: who it is and what it cost this batch.
@@ -127,6 +128,40 @@ pub fn run_token(cfg: &ClusterConfig, run_dir: &Path) -> Result<String, ClusterE
     Ok(t)
 }
 
+/// The answer to a join request (`payload`: its [`Hello`]), and for an
+/// admitted host that is ready for parts, its [`Event::Joined`].
+fn answer_join(
+    admission: &Admission,
+    payload: Option<&[u8]>,
+    welcome: &JoinReply,
+) -> (JoinReply, Option<Event>) {
+    let hello: Result<Hello, String> = match payload {
+        Some(p) => wire::decode(p),
+        None => Err("a join request without a payload".into()),
+    };
+    match hello {
+        Err(reason) => (JoinReply::Refused { reason }, None),
+        Ok(h) => match admission.refuse(&h) {
+            Some(reason) => {
+                tracing::warn!(host = %format!("{:016x}", h.host), name = %h.name, %reason, "refused a host");
+                eprintln!(
+                    "fgrl cluster: refused host {} ({:016x}): {reason}",
+                    h.name, h.host
+                );
+                (JoinReply::Refused { reason }, None)
+            }
+            None => {
+                let joined = h.ready.then(|| Event::Joined {
+                    host: h.host,
+                    slots: h.slots as usize,
+                    name: h.name.clone(),
+                });
+                (welcome.clone(), joined)
+            }
+        },
+    }
+}
+
 impl ClusterRunner {
     /// Listens on `cfg.listen` and admits hosts presenting `token` for run
     /// `run_id`; they receive `config_toml` to run their policy and
@@ -152,40 +187,19 @@ impl ClusterRunner {
         let net_err = |what: &str, e: zenoh::Error| ClusterError::Net(format!("{what}: {e}"));
 
         let join_tx = tx.clone();
-        let rid = run_id.to_string();
+        let welcome = JoinReply::Welcome {
+            run_id: run_id.to_string(),
+            trainer_session,
+            config_toml,
+        };
         let _join = session
             .declare_queryable(wire::JOIN_KEY)
             .callback(move |q| {
-                let hello: Result<Hello, String> = match q.payload() {
-                    Some(p) => wire::decode(&p.to_bytes()),
-                    None => Err("a join request without a payload".into()),
-                };
-                let reply = match hello {
-                    Err(e) => JoinReply::Refused { reason: e },
-                    Ok(h) => match admission.refuse(&h) {
-                        Some(reason) => {
-                            tracing::warn!(host = %format!("{:016x}", h.host), name = %h.name, %reason, "refused a host");
-                            eprintln!("fgrl cluster: refused host {} ({:016x}): {reason}", h.name, h.host);
-                            JoinReply::Refused { reason }
-                        }
-                        None => {
-                            if h.ready {
-                                join_tx
-                                    .send(Event::Joined {
-                                        host: h.host,
-                                        slots: h.slots as usize,
-                                        name: h.name.clone(),
-                                    })
-                                    .ok();
-                            }
-                            JoinReply::Welcome {
-                                run_id: rid.clone(),
-                                trainer_session,
-                                config_toml: config_toml.clone(),
-                            }
-                        }
-                    },
-                };
+                let payload = q.payload().map(|p| p.to_bytes());
+                let (reply, joined) = answer_join(&admission, payload.as_deref(), &welcome);
+                if let Some(ev) = joined {
+                    join_tx.send(ev).ok();
+                }
                 if let Err(e) = q.reply(q.key_expr().clone(), wire::encode(&reply)).wait() {
                     tracing::warn!(error = %e, "could not answer a join request");
                 }
@@ -214,7 +228,10 @@ impl ClusterRunner {
                 let bytes = s.payload().to_bytes();
                 match wire::decode::<ReturnsMsg>(&bytes) {
                     Ok(m) => {
-                        ret_tx.send(Event::Returns(Box::new(m), bytes.len())).ok();
+                        let at = wire::unix_ns();
+                        ret_tx
+                            .send(Event::Returns(Box::new(m), bytes.len(), at))
+                            .ok();
                     }
                     Err(e) => tracing::warn!(error = %e, "undecodable returns"),
                 }
@@ -405,11 +422,10 @@ impl ClusterRunner {
                     Vec::new()
                 }
             },
-            Event::Returns(m, bytes) => {
+            Event::Returns(m, bytes, recv) => {
                 if m.trainer_session != self.trainer_session || m.batch != self.batch {
                     return Ok(Vec::new()); // an earlier batch's or trainer's
                 }
-                let recv = wire::unix_ns();
                 if let Some(h) = self.hosts.get_mut(&m.host) {
                     h.bytes_in += bytes as u64;
                 }
