@@ -167,13 +167,13 @@ enum Command {
         #[arg(long)]
         clean: bool,
     },
-    /// Run a benchmark suite (clustering, cmaes, mujoco, runtime, faults, chaos) and write JSON lines (chaos: a soak of --seconds, default 60).
+    /// Run a benchmark suite (clustering, cmaes, mujoco, runtime, faults, chaos, cluster) and write JSON lines (chaos: a soak of --seconds, default 60).
     Bench {
         /// Suite name.
         suite: String,
         /// Run config the suite measures (default: configs/clustering/fgnn.toml;
         /// for mujoco the folder `configs`, i.e. its walker, humanoid, cheetah
-        /// and hopper configs; for runtime configs/launch/walker-fgnn.toml).
+        /// and hopper configs; for runtime and cluster configs/launch/walker-fgnn.toml).
         #[arg(long)]
         config: Option<PathBuf>,
         /// Generations timed for the per-stage split.
@@ -515,7 +515,7 @@ fn run_command(command: Command) -> Result<()> {
             let config = config.unwrap_or_else(|| {
                 PathBuf::from(match suite.as_str() {
                     "mujoco" => "configs",
-                    "runtime" => "configs/launch/walker-fgnn.toml",
+                    "runtime" | "cluster" => "configs/launch/walker-fgnn.toml",
                     "faults" | "chaos" => "configs/launch/clustering-fgnn.toml",
                     _ => "configs/clustering/fgnn.toml",
                 })

@@ -7,10 +7,12 @@
 //! * [`mujoco`]: raw physics vs env vs training, per agent;
 //! * [`runtime`]: raw ping-pong vs runtime round trip, launch vs train;
 //! * [`faults`]: detection and recovery times of killed processes;
+//! * [`cluster`]: trainer and two local worker hosts vs one `fgrl launch`;
 //! * [`chaos`]: a run soaked in random kills, stops and bad values, against
 //!   the same run undisturbed.
 
 pub mod chaos;
+pub mod cluster;
 pub mod clustering;
 pub mod faults;
 pub mod mujoco;
@@ -32,6 +34,7 @@ pub fn run_suite(name: &str, opts: &ClusteringBench) -> anyhow::Result<()> {
         "mujoco" => mujoco::mujoco_suite(opts, &mut log)?,
         "runtime" => runtime::runtime_suite(opts, &mut log)?,
         "faults" => faults::faults_suite(opts, &mut log)?,
+        "cluster" => cluster::cluster_suite(opts, &mut log)?,
         "chaos" => {
             let r = chaos::chaos_suite(opts, &mut log);
             // The figures so far are written even when the soak failed.
@@ -39,7 +42,7 @@ pub fn run_suite(name: &str, opts: &ClusteringBench) -> anyhow::Result<()> {
             r?
         }
         other => anyhow::bail!(
-            "unknown bench suite `{other}` (known: clustering, cmaes, mujoco, runtime, faults, chaos)"
+            "unknown bench suite `{other}` (known: clustering, cmaes, mujoco, runtime, faults, chaos, cluster)"
         ),
     }
     log.write(opts.out)?;

@@ -1,0 +1,190 @@
+//! `fgrl bench cluster`: the trainer and two worker hosts on this machine
+//! (`fgrl cluster` + two `fgrl host`, over zenoh on 127.0.0.1) against one
+//! `fgrl launch` of the same config with the same slots, in back-to-back
+//! pairs ([`PAIRS`]). Per pair it records:
+//!
+//! * `cluster.throughput_ratio`: env steps per second of the cluster run over
+//!   the launched one's, both over generations 1.. (`metrics.csv`'s
+//!   `env_steps` and `wall_seconds`; generation 0 includes the start-up);
+//! * `cluster.bytes_to_host_per_generation` / `cluster.bytes_to_trainer_per_generation`:
+//!   per host and training batch, from the trainer's `profile/cluster.jsonl`;
+//! * `cluster.params_to_host_p50_ms`, `…_p99_ms`, `cluster.returns_from_host_p50_ms`,
+//!   `…_p99_ms`: the cross-host hops of the trainer's profile;
+//! * `cluster.same_figures`: 1 when both runs' `metrics.csv` (time columns
+//!   aside) are identical.
+//!
+//! The two hosts get one simulator with the config's slots each and a policy
+//! of one lane; the launched run gets the config's process graph with two
+//! simulators. No netem namespace: it needs privileges the bench does not ask for.
+
+use std::path::Path;
+use std::process::{Child, Stdio};
+
+use anyhow::{bail, Context};
+
+use super::runtime::{fgrl_command, metrics_column};
+use super::suite::{BenchLog, ClusteringBench};
+use crate::config::RunConfig;
+use crate::metrics::{median, without_timing};
+use crate::processes::ProcessGraph;
+use fgrl_ipc::profiler::Hop;
+
+/// Back-to-back pairs measured.
+pub const PAIRS: usize = 3;
+const TOKEN: &str = "fgrl-bench-cluster";
+
+/// Steady-state env steps per second of a finished run (generations 1..).
+fn steps_per_second(dir: &Path) -> anyhow::Result<f64> {
+    let steps = metrics_column(dir, "env_steps")?;
+    let wall = metrics_column(dir, "wall_seconds")?;
+    if steps.len() < 2 {
+        bail!("{}: fewer than 2 generations", dir.display());
+    }
+    Ok(steps[1..].iter().sum::<f64>() / wall[1..].iter().sum::<f64>().max(1e-9))
+}
+
+fn wait_ok(mut c: Child, what: &str) -> anyhow::Result<()> {
+    let s = c.wait().with_context(|| what.to_string())?;
+    if !s.success() {
+        bail!("{what}: {s}");
+    }
+    Ok(())
+}
+
+/// One cluster run in `dir`: trainer and two hosts, to their end.
+fn cluster_run(config: &Path, sets: &[String], slots: usize, dir: &Path) -> anyhow::Result<()> {
+    let port = std::net::TcpListener::bind("127.0.0.1:0")?
+        .local_addr()?
+        .port();
+    let endpoint = format!("tcp/127.0.0.1:{port}");
+    let mut s = sets.to_vec();
+    s.push(format!("cluster.listen=\"{endpoint}\""));
+    s.push(format!("cluster.token=\"{TOKEN}\""));
+    let run = dir.join("run");
+    let trainer = fgrl_command("cluster", config, &s, &run)?
+        .stderr(Stdio::null())
+        .spawn()?;
+    let mut hosts = Vec::new();
+    for name in ["a", "b"] {
+        let mut c = std::process::Command::new(std::env::current_exe()?);
+        c.arg("host")
+            .args(["--connect", &endpoint, "--token", TOKEN, "--name", name])
+            .args(["--sims", "1", "--slots", &slots.to_string()])
+            .args(["--set", "processes.policy.threads=1", "--dir"])
+            .arg(dir.join(format!("host-{name}")))
+            .stdin(Stdio::null())
+            .stdout(Stdio::null())
+            .stderr(Stdio::null());
+        hosts.push(c.spawn()?);
+    }
+    wait_ok(trainer, "fgrl cluster")?;
+    for (h, name) in hosts.into_iter().zip(["a", "b"]) {
+        wait_ok(h, &format!("fgrl host {name}"))?;
+    }
+    Ok(())
+}
+
+/// Bytes to and from each host per training batch (`profile/cluster.jsonl`).
+fn traffic(run: &Path) -> anyhow::Result<(Vec<f64>, Vec<f64>)> {
+    let path = run
+        .join("profile")
+        .join(crate::cluster::trainer::TRAFFIC_FILE);
+    let text = std::fs::read_to_string(&path).with_context(|| path.display().to_string())?;
+    let (mut to_host, mut to_trainer) = (Vec::new(), Vec::new());
+    for line in text.lines() {
+        let v: serde_json::Value = serde_json::from_str(line)?;
+        if v["phase"] != "train" {
+            continue;
+        }
+        for h in v["hosts"].as_array().into_iter().flatten() {
+            to_host.push(h["bytes_to_host"].as_f64().unwrap_or(f64::NAN));
+            to_trainer.push(h["bytes_to_trainer"].as_f64().unwrap_or(f64::NAN));
+        }
+    }
+    Ok((to_host, to_trainer))
+}
+
+/// p50 and p99 of a hop of the trainer's profile, ms.
+fn hop_ms(run: &Path, hop: Hop) -> anyhow::Result<(f64, f64)> {
+    let p = fgrl_ipc::profiler::load_file(&run.join("profile").join("trainer-0.json"))
+        .map_err(|e| anyhow::anyhow!("{e}"))?;
+    let h = p
+        .hops
+        .iter()
+        .find(|(k, _)| *k == hop)
+        .map(|(_, h)| h)
+        .with_context(|| format!("no {} in the trainer's profile", hop.name()))?;
+    let ms = |q: f64| h.value_at_quantile(q) as f64 / 1e6;
+    Ok((ms(0.5), ms(0.99)))
+}
+
+/// The suite.
+pub fn cluster_suite(opts: &ClusteringBench, log: &mut BenchLog) -> anyhow::Result<()> {
+    let sets = vec![
+        format!("run.generations={}", opts.generations.max(2)),
+        "run.threads=1".to_string(),
+    ];
+    let graph = ProcessGraph::from_config(&RunConfig::load(opts.config, &sets)?)?;
+    let tmp = tempfile::tempdir()?;
+    let (mut ratios, mut same) = (Vec::new(), true);
+    for pair in 0..PAIRS {
+        let launched = tmp.path().join(format!("launch-{pair}"));
+        let mut s = sets.clone();
+        s.push("processes.sim.count=2".into());
+        let o = fgrl_command("launch", opts.config, &s, &launched)?.output()?;
+        if !o.status.success() {
+            bail!(
+                "fgrl launch: {}\n{}",
+                o.status,
+                String::from_utf8_lossy(&o.stderr)
+            );
+        }
+        let dir = tmp.path().join(format!("cluster-{pair}"));
+        cluster_run(opts.config, &sets, graph.slots, &dir)?;
+        let run = dir.join("run");
+        let ratio = steps_per_second(&run)? / steps_per_second(&launched)?;
+        log.record(
+            "cluster.throughput_ratio",
+            ratio,
+            "cluster / launch env steps per s",
+        );
+        ratios.push(ratio);
+        let read = |d: &Path| std::fs::read_to_string(d.join(crate::train::files::METRICS));
+        same &= without_timing(&read(&run)?) == without_timing(&read(&launched)?);
+        let (mut to_host, mut to_trainer) = traffic(&run)?;
+        log.record(
+            "cluster.bytes_to_host_per_generation",
+            median(&mut to_host),
+            "B per host (median)",
+        );
+        log.record(
+            "cluster.bytes_to_trainer_per_generation",
+            median(&mut to_trainer),
+            "B per host (median)",
+        );
+        for (hop, name) in [
+            (Hop::ParamsToHost, "params_to_host"),
+            (Hop::ReturnsFromHost, "returns_from_host"),
+        ] {
+            let (p50, p99) = hop_ms(&run, hop)?;
+            log.record(&format!("cluster.{name}_p50_ms"), p50, "ms");
+            log.record(&format!("cluster.{name}_p99_ms"), p99, "ms");
+        }
+    }
+    log.record(
+        "cluster.throughput_ratio_median",
+        median(&mut ratios),
+        "cluster / launch",
+    );
+    log.record(
+        "cluster.same_figures",
+        f64::from(u8::from(same)),
+        "1 = identical metrics",
+    );
+    log.skipped(
+        "cluster.netem",
+        "ms",
+        "needs a network namespace (root); not attempted",
+    );
+    Ok(())
+}
