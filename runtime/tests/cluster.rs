@@ -12,6 +12,7 @@ use std::io::Read;
 use std::os::unix::process::CommandExt;
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Output, Stdio};
+use std::sync::atomic::{AtomicU16, Ordering};
 use std::time::{Duration, Instant};
 
 use fgrl_runtime::metrics::without_timing;
@@ -25,13 +26,20 @@ fn config(name: &str) -> PathBuf {
         .join(name)
 }
 
-/// A port nobody listens on now.
+/// A port nobody listens on now, below Linux's ephemeral range (32768..):
+/// a port the kernel handed out to `bind(0)` and took back may be given to
+/// another test's outgoing connection before the trainer listens on it.
+/// Each call of this process tries the next candidate.
 fn free_port() -> u16 {
-    std::net::TcpListener::bind("127.0.0.1:0")
-        .unwrap()
-        .local_addr()
-        .unwrap()
-        .port()
+    static NEXT: AtomicU16 = AtomicU16::new(0);
+    loop {
+        let k = NEXT.fetch_add(1, Ordering::SeqCst);
+        let base = (std::process::id() % 500) as u16 * 20;
+        let port = 20_000 + (base + k) % 12_000;
+        if std::net::TcpListener::bind(("127.0.0.1", port)).is_ok() {
+            return port;
+        }
+    }
 }
 
 fn endpoint(port: u16) -> String {

@@ -104,6 +104,10 @@ pub struct Dispatcher<R> {
     /// Parts a host may hold at once: one running, one waiting behind it so
     /// that the host never waits for the network between parts.
     pub max_in_flight: usize,
+    /// Guided self-scheduling: a part is at least the remaining sets' share
+    /// of half a round over the hosts (large parts first, small at the end),
+    /// so a host's policy waits for a part's longest episode less often.
+    pub guided: bool,
 }
 
 impl<R> Dispatcher<R> {
@@ -117,6 +121,7 @@ impl<R> Dispatcher<R> {
             next_set: 0,
             timeout,
             max_in_flight: 2,
+            guided: true,
         }
     }
 
@@ -338,14 +343,19 @@ impl<R> Dispatcher<R> {
         out
     }
 
-    /// Cuts the next part: as many sets as fill `slots` (at least one), the
-    /// leading evaluation's episodes counted in the first part's.
+    /// Cuts the next part: as many sets as fill `slots` (at least one; the
+    /// leading evaluation's episodes count in the first part's), or more
+    /// when [`Dispatcher::guided`].
     fn cut_next(&mut self, shape: BatchShape, slots: usize) -> usize {
         let first = self.parts.is_empty();
         let lead = if first { shape.lead_eval } else { 0 };
         let eps = shape.episodes_per_set;
-        let want = slots.saturating_sub(lead).div_ceil(eps).max(1);
-        let num_sets = want.min(shape.num_sets - self.next_set);
+        let remaining = shape.num_sets - self.next_set;
+        let mut want = slots.saturating_sub(lead).div_ceil(eps).max(1);
+        if self.guided {
+            want = want.max(remaining.div_ceil(2 * self.hosts.len().max(1)));
+        }
+        let num_sets = want.min(remaining);
         let index = self.parts.len();
         self.parts.push(Part {
             index,
@@ -403,6 +413,7 @@ mod tests {
     fn parts_follow_capacity_and_results_come_back_in_job_order() {
         let t0 = Instant::now();
         let mut d = Dispatcher::<usize>::new(Duration::from_secs(5));
+        d.guided = false;
         assert!(d.start(shape(3, 20, 2)).is_empty(), "no host yet");
         // Host 1: 8 slots; the first part carries the 3 evaluation episodes.
         assert_eq!(sends(&d.join(1, 8, t0)), vec![(1, 0), (1, 1)]);
@@ -449,6 +460,7 @@ mod tests {
     fn a_host_that_finishes_early_takes_more() {
         let t0 = Instant::now();
         let mut d = Dispatcher::<usize>::new(Duration::from_secs(5));
+        d.guided = false;
         d.join(1, 4, t0);
         d.join(2, 4, t0);
         let first = sends(&d.start(shape(0, 40, 1)));
@@ -480,6 +492,7 @@ mod tests {
     fn a_lost_hosts_parts_run_again_elsewhere_and_late_copies_are_not_kept() {
         let t0 = Instant::now();
         let mut d = Dispatcher::<usize>::new(Duration::from_secs(5));
+        d.guided = false;
         d.join(1, 1, t0);
         d.join(2, 1, t0);
         d.start(shape(0, 6, 1));
@@ -512,6 +525,7 @@ mod tests {
     fn a_silent_host_is_lost_after_the_timeout() {
         let t0 = Instant::now();
         let mut d = Dispatcher::<usize>::new(Duration::from_secs(5));
+        d.guided = false;
         d.join(1, 1, t0);
         d.join(2, 1, t0);
         d.max_in_flight = 1;
@@ -531,6 +545,7 @@ mod tests {
     fn a_host_joining_mid_batch_takes_work_and_wrong_results_are_refused() {
         let t0 = Instant::now();
         let mut d = Dispatcher::<usize>::new(Duration::from_secs(5));
+        d.guided = false;
         d.join(1, 1, t0);
         d.start(shape(0, 6, 1));
         assert_eq!(sends(&d.join(2, 2, t0)), vec![(2, 2), (2, 3)]);
@@ -555,6 +570,7 @@ mod tests {
     fn a_part_given_back_runs_again_and_an_evaluation_alone_is_one_part() {
         let t0 = Instant::now();
         let mut d = Dispatcher::<usize>::new(Duration::from_secs(5));
+        d.guided = false;
         d.join(1, 8, t0);
         assert_eq!(sends(&d.start(shape(0, 1, 5))), vec![(1, 0)]);
         assert_eq!(d.parts().len(), 1);
@@ -562,5 +578,34 @@ mod tests {
         finish(&mut d, 1, 0, t0);
         assert_eq!(d.take_results().unwrap(), (0..5).collect::<Vec<_>>());
         assert!(d.take_results().is_none(), "the batch is over");
+    }
+
+    #[test]
+    fn guided_parts_start_large_and_shrink_to_the_slots() {
+        let t0 = Instant::now();
+        let mut d = Dispatcher::<usize>::new(Duration::from_secs(5));
+        d.join(1, 4, t0);
+        d.join(2, 4, t0);
+        d.start(shape(0, 40, 1));
+        // Drain in whatever order the hosts get parts.
+        while let Some((&h, _)) = d.hosts.iter().find(|(_, s)| !s.in_flight.is_empty()) {
+            let p = d.hosts[&h].in_flight[0];
+            finish(&mut d, h, p, t0);
+        }
+        let sizes: Vec<usize> = d.parts().iter().map(|p| p.num_sets).collect();
+        assert_eq!(
+            sizes[0], 10,
+            "a quarter of 40 sets over two hosts: {sizes:?}"
+        );
+        assert!(sizes.windows(2).all(|w| w[0] >= w[1]), "{sizes:?}");
+        assert!(
+            sizes[..sizes.len() - 1].iter().all(|&n| n >= 4),
+            "{sizes:?}"
+        );
+        assert!(
+            sizes.len() < 10,
+            "fewer parts than one per 4 slots: {sizes:?}"
+        );
+        assert_eq!(d.take_results().unwrap(), (0..40).collect::<Vec<_>>());
     }
 }
