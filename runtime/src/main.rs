@@ -135,6 +135,13 @@ enum Command {
     Policy(fgrl_runtime::cli::PolicyArgs),
     /// The trainer process of a launched run.
     Trainer(fgrl_runtime::cli::TrainerArgs),
+    /// Train with the episodes spread over worker hosts (`fgrl host`) joined over zenoh.
+    Cluster(fgrl_runtime::cluster::cli::ClusterArgs),
+    /// A worker host of a `fgrl cluster` run: its own policy and simulators.
+    Host(fgrl_runtime::cluster::cli::HostArgs),
+    /// The serving process of a worker host (started by `fgrl host`).
+    #[command(hide = true)]
+    HostWorker(fgrl_runtime::cluster::cli::HostWorkerArgs),
     /// Latency profile of a launched run: p50/p90/p99/max per hop and per
     /// process, and a Chrome trace (Perfetto) of a window of steps.
     Profile {
@@ -164,13 +171,13 @@ enum Command {
         #[arg(long)]
         clean: bool,
     },
-    /// Run a benchmark suite (clustering, cmaes, mujoco, runtime, faults, chaos) and write JSON lines (chaos: a soak of --seconds, default 60).
+    /// Run a benchmark suite (clustering, cmaes, mujoco, runtime, faults, chaos, cluster) and write JSON lines (chaos: a soak of --seconds, default 60).
     Bench {
         /// Suite name.
         suite: String,
         /// Run config the suite measures (default: configs/clustering/fgnn.toml;
         /// for mujoco the folder `configs`, i.e. its walker, humanoid, cheetah
-        /// and hopper configs; for runtime configs/launch/walker-fgnn.toml).
+        /// and hopper configs; for runtime and cluster configs/launch/walker-fgnn.toml).
         #[arg(long)]
         config: Option<PathBuf>,
         /// Generations timed for the per-stage split.
@@ -253,6 +260,9 @@ impl Command {
             Command::Sim(_) | Command::BenchChaosSim { .. } => "sim",
             Command::Policy(_) => "policy",
             Command::Trainer(_) => "trainer",
+            Command::Cluster(_) => "cluster",
+            Command::Host(_) => "host",
+            Command::HostWorker(_) => "host-worker",
             _ => "fgrl",
         }
     }
@@ -285,6 +295,9 @@ fn real_main() -> Result<()> {
         Command::Sim(a) => fgrl_runtime::cli::sim(a)?,
         Command::Policy(a) => fgrl_runtime::cli::policy(a)?,
         Command::Trainer(a) => fgrl_runtime::cli::trainer(a)?,
+        Command::Cluster(a) => fgrl_runtime::cluster::cli::cluster_cmd(a)?,
+        Command::Host(a) => fgrl_runtime::cluster::cli::host_cmd(a)?,
+        Command::HostWorker(a) => fgrl_runtime::cluster::cli::host_worker_cmd(a)?,
         Command::BenchPeer { run_id } => {
             fgrl_runtime::bench::runtime::peer(&run_id)?;
             exit::OK
@@ -308,6 +321,9 @@ fn run_command(command: Command) -> Result<()> {
         | Command::Sim(_)
         | Command::Policy(_)
         | Command::Trainer(_)
+        | Command::Cluster(_)
+        | Command::Host(_)
+        | Command::HostWorker(_)
         | Command::BenchPeer { .. }
         | Command::BenchChaosSim { .. } => {
             unreachable!("handled in real_main")
@@ -376,7 +392,7 @@ fn run_command(command: Command) -> Result<()> {
             let config = config.unwrap_or_else(|| {
                 PathBuf::from(match suite.as_str() {
                     "mujoco" => "configs",
-                    "runtime" => "configs/launch/walker-fgnn.toml",
+                    "runtime" | "cluster" => "configs/launch/walker-fgnn.toml",
                     "faults" | "chaos" => "configs/launch/clustering-fgnn.toml",
                     _ => "configs/clustering/fgnn.toml",
                 })
