@@ -123,6 +123,13 @@ fn flag(out: &mut Vec<OsString>, name: &str, value: impl Into<OsString>) {
 }
 
 impl RoleRun {
+    /// The run's arguments (`--run-id`, `--config`, `--set`, `--profile-dir`).
+    pub fn to_args(&self) -> Vec<OsString> {
+        let mut out = Vec::new();
+        self.push_args(&mut out);
+        out
+    }
+
     fn push_args(&self, out: &mut Vec<OsString>) {
         flag(out, "run-id", &self.run_id);
         flag(out, "config", &self.config);

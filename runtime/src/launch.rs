@@ -98,6 +98,18 @@ pub struct LaunchPlan {
     pub quiet: bool,
     /// The checked process graph.
     pub graph: ProcessGraph,
+    /// `fgrl host`: what runs in the trainer's seat instead of `fgrl
+    /// trainer` (the worker serving a remote trainer's batches).
+    pub host_worker: Option<WorkerCommand>,
+}
+
+/// The serving process of a worker host (`fgrl host`), in the trainer's seat.
+#[derive(Clone, Debug, Default)]
+pub struct WorkerCommand {
+    /// Arguments after `fgrl host-worker --run-id RUN --config CONFIG [--set ...]`.
+    pub args: Vec<String>,
+    /// Environment of the child (the token, kept off the command line).
+    pub env: Vec<(String, String)>,
 }
 
 impl LaunchPlan {
@@ -126,6 +138,7 @@ impl LaunchPlan {
                 generations: None,
                 quiet: false,
                 graph,
+                host_worker: None,
             },
             cfg,
         ))
@@ -147,6 +160,18 @@ impl LaunchPlan {
             set: self.overrides.clone(),
             profile_dir: Some(self.run_dir.join(fgrl_ipc::profiler::DIR)),
         };
+        if let Some(w) = self.host_worker.as_ref().filter(|_| role == "trainer") {
+            // `fgrl host`: the worker serving a remote trainer sits in the
+            // trainer's seat.
+            let mut c = Command::new(exe);
+            c.arg("host-worker")
+                .args(run().to_args())
+                .args(&w.args)
+                .envs(w.env.iter().map(|(k, v)| (k, v)));
+            c.env(crate::logging::EVENTS_ENV, self.run_dir.join(LAUNCH_LOG));
+            die_with_parent(&mut c);
+            return c;
+        }
         let args = match role {
             "trainer" => {
                 let resume = self.resume || restart;

@@ -9,9 +9,9 @@
 //! [`sensitivity`]), the
 //! benchmarks ([`bench`](mod@bench)), the role processes of the multi-process
 //! runtime ([`roles`]: simulator, policy, trainer), the supervisor
-//! ([`launch`]), its command line ([`cli`]), the latency report
-//! ([`profile`]), logs and events ([`logging`]) and the exit codes
-//! ([`exit`]). The wire protocol, the
+//! ([`launch`]), worker hosts over zenoh ([`cluster`]), its command line
+//! ([`cli`]), the latency report ([`profile`]), logs and events
+//! ([`logging`]) and the exit codes ([`exit`]). The wire protocol, the
 //! shared-memory data plane and the simulator side are the `fgrl-ipc` crate.
 //! The cargo feature `mujoco` (default) adds the modular MuJoCo environments
 //! (`env.kind = "mujoco"`).
@@ -26,6 +26,7 @@
 pub mod analyse;
 pub mod bench;
 pub mod cli;
+pub mod cluster;
 pub mod config;
 pub mod exit;
 pub mod external;

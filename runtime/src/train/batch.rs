@@ -6,7 +6,7 @@
 use rayon::prelude::*;
 
 use fgrl_policy::{Policy, RewardConfig};
-use fgrl_trainer::Generation;
+use fgrl_trainer::{Generation, PopulationTrainer};
 
 use crate::config::RunConfig;
 use crate::rollout::{EnvPrototype, EpisodeResult, SetupError, Slot};
@@ -92,6 +92,11 @@ pub trait EpisodeRunner {
     }
     /// The run is over (finished, interrupted or failed): release the workers.
     fn finish(&mut self) {}
+    /// Called before every batch with the trainer as it stands (its pending
+    /// candidates are the training batch's): a runner on other machines
+    /// takes the generation's [`PopulationTrainer::sampling_recipe`] from
+    /// it instead of shipping every candidate. The default ignores it.
+    fn asked(&mut self, _trainer: &PopulationTrainer) {}
 }
 
 /// Fails with [`TrainError::NonFinite`] at the first return of `results`

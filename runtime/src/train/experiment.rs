@@ -528,6 +528,7 @@ impl Experiment {
 
     /// Runs one batch through the runner.
     fn run_one(&mut self, batch: &EpisodeBatch) -> Result<Vec<EpisodeResult>, TrainError> {
+        self.runner.asked(&self.trainer);
         let results = self.runner.run(batch)?;
         check_finite(batch, &results)?;
         Ok(results)
@@ -539,6 +540,7 @@ impl Experiment {
         eval: &EpisodeBatch,
         train: &EpisodeBatch,
     ) -> Result<(Vec<EpisodeResult>, Vec<EpisodeResult>), TrainError> {
+        self.runner.asked(&self.trainer);
         let (e, t) = self.runner.run_with_eval(eval, train)?;
         check_finite(eval, &e)?;
         check_finite(train, &t)?;
