@@ -74,11 +74,15 @@ fn walker_launch_trains_like_train_and_profiles_every_hop() {
     let profiles = fgrl_runtime::profile::load_dir(&l).unwrap();
     assert_eq!(profiles.len(), 4);
 
-    // The table names every hop, each recorded.
+    // The table names every hop of one machine, each recorded (the
+    // cross-host hops exist only in `fgrl cluster` runs).
     let o = Command::new(FGRL).arg("profile").arg(&l).output().unwrap();
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     let table = String::from_utf8_lossy(&o.stdout);
-    for hop in fgrl_ipc::profiler::HOPS {
+    for hop in fgrl_ipc::profiler::HOPS
+        .into_iter()
+        .filter(|h| !h.is_cross_host())
+    {
         let row = table
             .lines()
             .find(|r| r.starts_with(hop.name()))

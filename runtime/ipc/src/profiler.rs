@@ -104,6 +104,11 @@ impl Hop {
             }
         }
     }
+    /// Between machines (`fgrl cluster` and its hosts): recorded only in
+    /// runs that span hosts.
+    pub fn is_cross_host(self) -> bool {
+        matches!(self, Hop::ParamsToHost | Hop::ReturnsFromHost)
+    }
     /// By name.
     pub fn from_name(name: &str) -> Option<Hop> {
         HOPS.iter().copied().find(|h| h.name() == name)
