@@ -128,23 +128,93 @@ fn default_goal_activation() -> GoalActivation {
     GoalActivation::Softmax
 }
 
-/// Parameter layout of one level.
-#[derive(Clone, Debug, Default)]
-struct LevelLayout {
-    /// Level 0: `W1` (no bias).
-    encoder: Option<Linear>,
-    /// Level 0: action function.
-    mu: Option<Mlp>,
-    /// Level >= 1: encoding of the children's `h0`.
-    rho: Option<Mlp>,
-    /// Level >= 1: goals for the children.
-    psi: Option<Mlp>,
-    /// Below the top: message function.
+/// Where each function's parameters sit in the level vectors, by model family:
+/// a variant holds exactly the functions its models have, so the forward
+/// passes match on it instead of unwrapping optional ones.
+#[derive(Clone, Debug)]
+enum Layout {
+    /// FGNN, FDS and GNN (a GNN has no managers).
+    Graph(GraphLayout),
+    /// DS: one level.
+    Ds {
+        /// `W1` (no bias).
+        encoder: Linear,
+        /// Output layer after `tanh(W1 x)`.
+        out: Linear,
+        /// Parameter count.
+        len: usize,
+    },
+    /// MLP: one level, the whole network.
+    Mlp {
+        /// The network over the concatenated observations.
+        mlp: Mlp,
+        /// Parameter count.
+        len: usize,
+    },
+}
+
+impl Layout {
+    /// Parameter count of each level.
+    fn param_counts(&self) -> Vec<usize> {
+        match self {
+            Layout::Graph(g) => std::iter::once(g.workers.len)
+                .chain(g.managers.iter().map(|m| m.len))
+                .collect(),
+            Layout::Ds { len, .. } | Layout::Mlp { len, .. } => vec![*len],
+        }
+    }
+
+    /// Number of parameter vectors.
+    fn num_levels(&self) -> usize {
+        match self {
+            Layout::Graph(g) => 1 + g.managers.len(),
+            Layout::Ds { .. } | Layout::Mlp { .. } => 1,
+        }
+    }
+}
+
+/// The levels of a graph model: level 0 is `workers`, level `l >= 1` is
+/// `managers[l - 1]`.
+#[derive(Clone, Debug)]
+struct GraphLayout {
+    workers: WorkerLayout,
+    managers: Vec<ManagerLayout>,
+}
+
+impl GraphLayout {
+    /// The message function of level `l`; `None` without message passing
+    /// (FDS, `rounds = 0`) and at the top of a hierarchy.
+    fn phi(&self, l: usize) -> Option<Mlp> {
+        match l {
+            0 => self.workers.phi,
+            _ => self.managers[l - 1].phi,
+        }
+    }
+}
+
+/// Parameter layout of level 0 of a graph model, in vector order.
+#[derive(Clone, Copy, Debug)]
+struct WorkerLayout {
+    /// `W1` (no bias).
+    encoder: Linear,
+    /// Message function, if the model passes messages.
     phi: Option<Mlp>,
-    /// DS: output layer after `tanh(W1 x)`.
-    ds_out: Option<Linear>,
-    /// MLP: the whole network.
-    flat_mlp: Option<Mlp>,
+    /// Action function.
+    mu: Mlp,
+    /// Parameter count.
+    len: usize,
+}
+
+/// Parameter layout of a level `l >= 1` of a feudal model, in vector order.
+#[derive(Clone, Copy, Debug)]
+struct ManagerLayout {
+    /// Encoding of the children's `h0`.
+    rho: Mlp,
+    /// Message function, if the model passes messages and `l` is below the top.
+    phi: Option<Mlp>,
+    /// Goals for the children.
+    psi: Mlp,
+    /// Parameter count.
     len: usize,
 }
 
@@ -182,7 +252,7 @@ impl Adjacency {
 pub struct Policy {
     config: ModelConfig,
     hierarchy: Hierarchy,
-    layouts: Vec<LevelLayout>,
+    layout: Layout,
     adjacency: Vec<Adjacency>,
     /// Goal size received by each level below the top.
     goal_dims: Vec<usize>,
@@ -273,7 +343,7 @@ impl Policy {
         let goal_dims: Vec<usize> = (0..top)
             .map(|l| if l == 0 { env.state_dim } else { upper })
             .collect();
-        let layouts = layouts_for(config, env, levels, rounds, &goal_dims);
+        let layout = layout_for(config, env, levels, rounds, &goal_dims);
         let adjacency = hierarchy
             .levels
             .iter()
@@ -282,7 +352,7 @@ impl Policy {
         Ok(Policy {
             config: config.clone(),
             hierarchy,
-            layouts,
+            layout,
             adjacency,
             goal_dims,
             num_nodes: n,
@@ -303,11 +373,11 @@ impl Policy {
     }
     /// Number of parameter vectors (hierarchy levels; 1 for flat models).
     pub fn num_levels(&self) -> usize {
-        self.layouts.len()
+        self.layout.num_levels()
     }
     /// Parameter count of each level.
     pub fn param_counts(&self) -> Vec<usize> {
-        self.layouts.iter().map(|l| l.len).collect()
+        self.layout.param_counts()
     }
     /// True for feudal models (levels below the top earn intrinsic rewards).
     pub fn is_feudal(&self) -> bool {
@@ -409,10 +479,12 @@ impl Policy {
             state.prev_state[i * self.state_dim..(i + 1) * self.state_dim]
                 .copy_from_slice(&obs[i * self.obs_dim..i * self.obs_dim + self.state_dim]);
         }
-        match self.config.kind {
-            ModelKind::Ds => self.act_ds(params[0], obs, state, actions),
-            ModelKind::Mlp => self.act_mlp(params[0], obs, state, actions),
-            _ => self.act_graph(params, obs, state, actions),
+        match &self.layout {
+            Layout::Ds { encoder, out, .. } => {
+                self.act_ds(encoder, out, params[0], obs, state, actions)
+            }
+            Layout::Mlp { mlp, .. } => self.act_mlp(mlp, params[0], obs, state, actions),
+            Layout::Graph(graph) => self.act_graph(graph, params, obs, state, actions),
         }
         state.t += 1;
     }
@@ -448,9 +520,15 @@ impl Policy {
         }
     }
 
-    fn act_ds(&self, p: &[f32], obs: &[f32], st: &mut PolicyState, actions: &mut [f32]) {
-        let lay = &self.layouts[0];
-        let (enc, out) = (lay.encoder.unwrap(), lay.ds_out.unwrap());
+    fn act_ds(
+        &self,
+        enc: &Linear,
+        out: &Linear,
+        p: &[f32],
+        obs: &[f32],
+        st: &mut PolicyState,
+        actions: &mut [f32],
+    ) {
         let aw = self.action_space.row_width();
         let no = out.outputs;
         for i in 0..self.num_nodes {
@@ -462,8 +540,14 @@ impl Policy {
         }
     }
 
-    fn act_mlp(&self, p: &[f32], obs: &[f32], st: &mut PolicyState, actions: &mut [f32]) {
-        let mlp = self.layouts[0].flat_mlp.unwrap();
+    fn act_mlp(
+        &self,
+        mlp: &Mlp,
+        p: &[f32],
+        obs: &[f32],
+        st: &mut PolicyState,
+        actions: &mut [f32],
+    ) {
         let aw = self.action_space.row_width();
         let no = self.action_space.policy_outputs();
         let mut hidden = std::mem::take(&mut st.hidden);
@@ -491,7 +575,14 @@ impl Policy {
         t.is_multiple_of(self.hierarchy.levels[level].goal_period)
     }
 
-    fn act_graph(&self, params: &[&[f32]], obs: &[f32], st: &mut PolicyState, actions: &mut [f32]) {
+    fn act_graph(
+        &self,
+        graph: &GraphLayout,
+        params: &[&[f32]],
+        obs: &[f32],
+        st: &mut PolicyState,
+        actions: &mut [f32],
+    ) {
         let levels = &self.hierarchy.levels;
         let top = levels.len() - 1;
         let t = st.t;
@@ -521,17 +612,17 @@ impl Policy {
             }
             below_top + 1
         } else {
-            self.encode_workers(params[0], obs, &mut st.h0[0]);
+            self.encode_workers(graph, params[0], obs, &mut st.h0[0]);
             1
         };
         st.next_h0_valid = false;
         for (l, &p) in params.iter().enumerate().take(max_h0 + 1).skip(reused) {
-            self.encode_level_in(l, p, &mut st.h0, &mut st.side_a, &mut st.hidden);
+            self.encode_level_in(graph, l, p, &mut st.h0, &mut st.side_a, &mut st.hidden);
         }
         // Message passing on the levels that need final representations.
         for l in 0..top.max(1) {
             if need_hf[l] {
-                self.propagate(l, params[l], st);
+                self.propagate(graph, l, params[l], st);
             }
         }
         if top > 0 && self.recomputes(top, t) {
@@ -541,12 +632,11 @@ impl Policy {
         // Top-down goals.
         for l in (1..=top).rev() {
             if self.recomputes(l, t) {
-                self.make_goals(l, params[l], st);
+                self.make_goals(graph, l, params[l], st);
             }
         }
         // Actions.
-        let lay = &self.layouts[0];
-        let mu = lay.mu.unwrap();
+        let mu = graph.workers.mu;
         let rep = self.config.representation;
         let gd = if top > 0 { self.goal_dims[0] } else { 0 };
         let aw = self.action_space.row_width();
@@ -574,35 +664,25 @@ impl Policy {
     }
 
     /// `h0 = W1 x` for every worker.
-    fn encode_workers(&self, p: &[f32], obs: &[f32], h0: &mut [f32]) {
-        let enc = self.layouts[0].encoder.unwrap();
+    fn encode_workers(&self, graph: &GraphLayout, p: &[f32], obs: &[f32], h0: &mut [f32]) {
+        let enc = graph.workers.encoder;
         enc.forward_rows(p, obs, h0, self.num_nodes);
     }
 
-    /// [`Self::encode_level`] on `levels[l]` from `levels[l - 1]`.
+    /// `h0` of level `l` (`levels[l]`) from `h0` of level `l-1`
+    /// (`levels[l - 1]`): aggregate `rho(h0 child)`.
     fn encode_level_in(
         &self,
+        graph: &GraphLayout,
         l: usize,
         p: &[f32],
         levels: &mut [Vec<f32>],
         scratch: &mut [f32],
         hidden: &mut [f32],
     ) {
+        let rho = graph.managers[l - 1].rho;
         let (lower, upper) = levels.split_at_mut(l);
-        self.encode_level(l, p, &lower[l - 1], &mut upper[0], scratch, hidden);
-    }
-
-    /// `h0` of level `l` from `h0` of level `l-1`: aggregate `rho(h0 child)`.
-    fn encode_level(
-        &self,
-        l: usize,
-        p: &[f32],
-        lower: &[f32],
-        upper: &mut [f32],
-        scratch: &mut [f32],
-        hidden: &mut [f32],
-    ) {
-        let rho = self.layouts[l].rho.unwrap();
+        let (lower, upper) = (&lower[l - 1], &mut upper[0]);
         let rep = self.config.representation;
         let below = &self.hierarchy.levels[l - 1];
         let this = &self.hierarchy.levels[l];
@@ -634,11 +714,11 @@ impl Policy {
     /// Message passing on level `l`: `h_i <- sum_j phi([h_i, h_j])` for `rounds` rounds,
     /// from `h0` into `hf`. With a linear output layer the second layer commutes
     /// with the sum, so each edge costs one hidden-width tanh.
-    fn propagate(&self, l: usize, p: &[f32], st: &mut PolicyState) {
+    fn propagate(&self, graph: &GraphLayout, l: usize, p: &[f32], st: &mut PolicyState) {
         let rep = self.config.representation;
         let n = self.hierarchy.levels[l].len();
         st.hf[l].copy_from_slice(&st.h0[l]);
-        let Some(phi) = self.layouts[l].phi else {
+        let Some(phi) = graph.phi(l) else {
             return;
         };
         if self.rounds == 0 {
@@ -699,8 +779,8 @@ impl Policy {
 
     /// Goals from level `l` to level `l-1`:
     /// `g_i = AGG_{k in P(i)} psi([s_k, hf_i, h0_i])`.
-    fn make_goals(&self, l: usize, p: &[f32], st: &mut PolicyState) {
-        let psi = self.layouts[l].psi.unwrap();
+    fn make_goals(&self, graph: &GraphLayout, l: usize, p: &[f32], st: &mut PolicyState) {
+        let psi = graph.managers[l - 1].psi;
         let rep = self.config.representation;
         let top = self.hierarchy.levels.len() - 1;
         let hid = psi.hidden();
@@ -767,9 +847,10 @@ impl Policy {
         st: &mut PolicyState,
         out: &mut [f32],
     ) {
-        if !self.is_feudal() {
+        // Flat models (GNN, DS, MLP) have no level below a top.
+        let (true, Layout::Graph(graph)) = (self.is_feudal(), &self.layout) else {
             return;
-        }
+        };
         let levels = &self.hierarchy.levels;
         let top = levels.len() - 1;
         let sd = self.state_dim;
@@ -832,9 +913,10 @@ impl Policy {
                 out[0] = sum / self.num_nodes as f32;
                 if top >= 2 {
                     // h0 of the new observation, bottom-up.
-                    self.encode_workers(params[0], next_obs, &mut st.next_h0[0]);
+                    self.encode_workers(graph, params[0], next_obs, &mut st.next_h0[0]);
                     for l in 1..top {
                         self.encode_level_in(
+                            graph,
                             l,
                             params[l],
                             &mut st.next_h0,
@@ -921,65 +1003,67 @@ fn hierarchy_for(
 }
 
 /// Where each function's parameters sit in each level's vector.
-fn layouts_for(
+fn layout_for(
     config: &ModelConfig,
     env: &EnvSpec,
     levels: usize,
     rounds: usize,
     goal_dims: &[usize],
-) -> Vec<LevelLayout> {
+) -> Layout {
     let n = env.num_nodes();
     let top = levels - 1;
     let rep = config.representation;
     let hid = config.hidden;
     let outputs = env.action_space.policy_outputs();
-    let mut layouts = Vec::with_capacity(levels);
     match config.kind {
         ModelKind::Ds => {
             let mut b = LayoutBuilder::default();
-            let encoder = Some(b.linear(env.obs_dim, hid, false));
-            let ds_out = Some(b.linear(hid, outputs, true));
-            layouts.push(LevelLayout {
+            let encoder = b.linear(env.obs_dim, hid, false);
+            let out = b.linear(hid, outputs, true);
+            Layout::Ds {
                 encoder,
-                ds_out,
+                out,
                 len: b.len(),
-                ..Default::default()
-            });
+            }
         }
         ModelKind::Mlp => {
             let mut b = LayoutBuilder::default();
-            let flat_mlp = Some(b.mlp(n * env.obs_dim, hid, n * outputs));
-            layouts.push(LevelLayout {
-                flat_mlp,
-                len: b.len(),
-                ..Default::default()
-            });
+            let mlp = b.mlp(n * env.obs_dim, hid, n * outputs);
+            Layout::Mlp { mlp, len: b.len() }
         }
-        _ => {
-            for l in 0..levels {
-                let mut b = LayoutBuilder::default();
-                let mut lay = LevelLayout::default();
-                if l == 0 {
-                    lay.encoder = Some(b.linear(env.obs_dim, rep, false));
-                } else {
-                    lay.rho = Some(b.mlp(rep, hid, rep));
-                }
-                if (l < top || top == 0) && rounds > 0 {
-                    lay.phi = Some(b.mlp(2 * rep, hid, rep));
-                }
-                if l == 0 {
-                    let g = if top > 0 { goal_dims[0] } else { 0 };
-                    lay.mu = Some(b.mlp(g + rep, hid, outputs));
-                } else {
+        ModelKind::Fgnn | ModelKind::Fds | ModelKind::Gnn => {
+            // Each level's functions in vector order: its encoding (`W1` or
+            // `rho`), `phi` (below the top, or on the only level of a GNN),
+            // then its output (`mu` or `psi`).
+            let mut b = LayoutBuilder::default();
+            let encoder = b.linear(env.obs_dim, rep, false);
+            let phi = (rounds > 0).then(|| b.mlp(2 * rep, hid, rep));
+            let g = if top > 0 { goal_dims[0] } else { 0 };
+            let mu = b.mlp(g + rep, hid, outputs);
+            let workers = WorkerLayout {
+                encoder,
+                phi,
+                mu,
+                len: b.len(),
+            };
+            let managers = (1..levels)
+                .map(|l| {
+                    let mut b = LayoutBuilder::default();
+                    let rho = b.mlp(rep, hid, rep);
+                    let phi = (l < top && rounds > 0).then(|| b.mlp(2 * rep, hid, rep));
                     let s_dim = if l == top { rep } else { goal_dims[l] };
-                    lay.psi = Some(b.mlp(s_dim + 2 * rep, hid, goal_dims[l - 1]));
-                }
-                lay.len = b.len();
-                layouts.push(lay);
-            }
+                    let psi = b.mlp(s_dim + 2 * rep, hid, goal_dims[l - 1]);
+                    ManagerLayout {
+                        rho,
+                        phi,
+                        psi,
+                        len: b.len(),
+                    }
+                })
+                .collect();
+            Layout::Graph(GraphLayout { workers, managers })
         }
     }
-    layouts
 }
 
 #[cfg(test)]
@@ -1025,8 +1109,11 @@ mod tests {
             *v = (i as f32 * 0.3).sin();
         }
         let mut h = st.h0[0].clone();
-        policy.propagate(0, &p, &mut st);
-        let phi = policy.layouts[0].phi.unwrap();
+        let Layout::Graph(graph) = &policy.layout else {
+            panic!("a GNN has a graph layout");
+        };
+        policy.propagate(graph, 0, &p, &mut st);
+        let phi = graph.workers.phi.unwrap();
         let adj = &policy.adjacency[0];
         let (rep, mut hidden, mut out) = (5, vec![0.0; 7], vec![0.0; 5]);
         for _ in 0..2 {
