@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # Checks that a change leaves the figures as they were: runs 3-generation
-# trainings (clustering FGNN and MLP, Walker, launched clustering and Walker)
+# trainings (clustering with each model, Walker, launched clustering and Walker)
 # with two fgrl binaries and compares metrics.csv (time columns aside) and
 # best.json byte for byte. Exit 1 when any differs.
 #
@@ -19,7 +19,7 @@ for r in rows:
     print(','.join(v for i, v in enumerate(r) if i not in drop))" "$1"
 }
 fail=0
-for c in clustering/fgnn clustering/mlp walker launch/clustering-fgnn launch/walker-fgnn; do
+for c in clustering/fgnn clustering/fds clustering/gnn clustering/ds clustering/mlp walker launch/clustering-fgnn launch/walker-fgnn; do
     n=${c//\//-}
     for side in old new; do
         exe=${!side}
