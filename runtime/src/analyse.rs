@@ -47,7 +47,7 @@ pub enum AnalyseError {
 
 /// The goals a trajectory holds: per level below the top, per node, per step.
 #[derive(Clone, Debug)]
-pub struct GoalSeries {
+pub(crate) struct GoalSeries {
     /// Per level: its node names.
     pub names: Vec<Vec<String>>,
     /// Per level, per node: the goal received at each step.
@@ -131,7 +131,7 @@ impl GoalSeries {
     }
 
     /// Pairs of nodes whose names differ only by `left` ↔ `right`, per level.
-    pub fn symmetric_pairs(&self) -> Vec<(usize, usize, usize)> {
+    pub(crate) fn symmetric_pairs(&self) -> Vec<(usize, usize, usize)> {
         let mut out = Vec::new();
         for (l, names) in self.names.iter().enumerate() {
             for (i, a) in names.iter().enumerate() {
@@ -172,7 +172,7 @@ impl GoalSeries {
 pub const EXACT_UP_TO: usize = 600;
 
 /// One-dimensional t-SNE of `samples` (rows of equal length), from a seeded start.
-pub fn tsne_1d(samples: &[Vec<f32>], perplexity: f32, seed: u64) -> Vec<f32> {
+pub(crate) fn tsne_1d(samples: &[Vec<f32>], perplexity: f32, seed: u64) -> Vec<f32> {
     let n = samples.len();
     if n < 4 {
         return vec![0.0; n];

@@ -1,6 +1,8 @@
 //! Run configuration: one TOML file, `--set key=value` overrides, strict
 //! validation (an unknown key is an error that names the file and the key).
 
+pub mod processes;
+
 use std::path::{Path, PathBuf};
 
 use serde::{Deserialize, Serialize};
@@ -80,13 +82,13 @@ pub struct RunSection {
 
 impl RunSection {
     /// The generation limit (unbounded when only `max_env_steps` is set).
-    pub fn generation_limit(&self) -> u64 {
+    pub(crate) fn generation_limit(&self) -> u64 {
         self.generations.unwrap_or(u64::MAX)
     }
 
     /// True once a run with `generations` done and `env_steps` taken has
     /// reached either of its limits.
-    pub fn budget_reached(&self, generations: u64, env_steps: u64) -> bool {
+    pub(crate) fn budget_reached(&self, generations: u64, env_steps: u64) -> bool {
         generations >= self.generation_limit()
             || self.max_env_steps.is_some_and(|max| env_steps >= max)
     }
@@ -143,6 +145,27 @@ pub enum HierarchyConfig {
     },
 }
 
+/// A serde error led by the whole key it is about: "unknown field `k` ...
+/// in `a.b`" becomes `a.b.k: unknown field ...`, and any other message that
+/// ends "in `a.b`" (a wrong type or value) becomes `a.b: ...`; a message
+/// without a key is returned as it is.
+pub(crate) fn name_the_key(message: &str) -> String {
+    let field = message
+        .strip_prefix("unknown field `")
+        .and_then(|rest| rest.split_once('`'))
+        .map(|(k, _)| k);
+    let table = message
+        .rsplit_once("in `")
+        .and_then(|(_, rest)| rest.split_once('`'))
+        .map(|(t, _)| t);
+    match (table, field) {
+        (Some(t), Some(k)) => format!("{t}.{k}: {message}"),
+        (None, Some(k)) => format!("{k}: {message}"),
+        (Some(t), None) => format!("{t}: {message}"),
+        (None, None) => message.to_string(),
+    }
+}
+
 /// A whole run configuration.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -164,7 +187,7 @@ pub struct RunConfig {
     /// The process graph of `fgrl launch` (validated by
     /// [`crate::processes::ProcessGraph::from_config`]; `fgrl train` ignores it).
     #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub processes: Option<toml::Table>,
+    pub processes: Option<processes::ProcessesTable>,
     /// Worker hosts of `fgrl cluster` (read by [`crate::cluster::ClusterConfig`];
     /// every other command ignores it).
     #[serde(default, skip_serializing_if = "Option::is_none")]
@@ -210,7 +233,7 @@ impl RunConfig {
         }
         let mut config: RunConfig = toml::Value::Table(value)
             .try_into()
-            .map_err(|e: toml::de::Error| invalid(e.to_string()))?;
+            .map_err(|e: toml::de::Error| invalid(name_the_key(&e.to_string())))?;
         if let Some(base) = base_dir {
             config.resolve_paths(base);
         }
@@ -242,21 +265,18 @@ impl RunConfig {
             EnvConfig::External(_) => {}
         }
         // Words of an external simulator command that name files next to the config.
-        if let Some(toml::Value::Array(words)) = self
+        if let Some(processes::ExternalCommand::Argv(words)) = self
             .processes
             .as_mut()
-            .and_then(|p| p.get_mut("external"))
-            .and_then(|e| e.as_table_mut())
-            .and_then(|e| e.get_mut("command"))
+            .and_then(|p| p.external.as_mut())
+            .and_then(|e| e.command.as_mut())
         {
-            for w in words.iter_mut() {
-                if let toml::Value::String(word) = w {
-                    let p = PathBuf::from(&*word);
-                    // A bare program name (`python3`) is looked up in PATH.
-                    if p.is_relative() && word.contains('/') && base.join(&p).exists() {
-                        let abs = std::path::absolute(base.join(&p)).unwrap_or(base.join(&p));
-                        *word = abs.to_string_lossy().into_owned();
-                    }
+            for word in words.iter_mut() {
+                let p = PathBuf::from(&*word);
+                // A bare program name (`python3`) is looked up in PATH.
+                if p.is_relative() && word.contains('/') && base.join(&p).exists() {
+                    let abs = std::path::absolute(base.join(&p)).unwrap_or(base.join(&p));
+                    *word = abs.to_string_lossy().into_owned();
                 }
             }
         }
@@ -410,6 +430,31 @@ mod tests {
         assert!(c.notes()[0].contains("flat"), "{:?}", c.notes());
         let c = RunConfig::from_toml_str(BASE, "x.toml", &[], None).unwrap();
         assert!(!c.hierarchy_unused() && c.notes().is_empty());
+    }
+
+    #[test]
+    fn serde_errors_are_led_by_their_whole_key() {
+        assert_eq!(
+            name_the_key("unknown field `slot`, expected `slots`\nin `processes.sim`\n"),
+            "processes.sim.slot: unknown field `slot`, expected `slots`\nin `processes.sim`\n"
+        );
+        assert_eq!(
+            name_the_key("invalid type: integer `1`, expected a boolean\nin `processes.policy.pin`"),
+            "processes.policy.pin: invalid type: integer `1`, expected a boolean\nin `processes.policy.pin`"
+        );
+        assert_eq!(
+            name_the_key("unknown field `gpu`"),
+            "gpu: unknown field `gpu`"
+        );
+        assert_eq!(name_the_key("missing field `run`"), "missing field `run`");
+        // The real path, through a whole config: a wrong type names its key
+        // (inside an internally tagged table such as `env` serde knows only
+        // the table).
+        let msg =
+            RunConfig::from_toml_str(BASE, "x.toml", &["run.generations=\"four\"".into()], None)
+                .unwrap_err()
+                .to_string();
+        assert!(msg.contains("x.toml: run.generations: "), "{msg}");
     }
 
     #[test]

@@ -22,7 +22,7 @@ use crate::processes::{GraphError, ProcessGraph};
 use fgrl_ipc::{check_run_id, cleanup_dead_nodes, remove_run_files, IpcError};
 
 /// How long children get to stop after SIGTERM before SIGKILL.
-pub const GRACE: Duration = Duration::from_secs(10);
+pub(crate) const GRACE: Duration = Duration::from_secs(10);
 
 /// Errors of `fgrl launch`.
 #[derive(Debug, thiserror::Error)]
@@ -151,9 +151,9 @@ impl LaunchPlan {
     }
 
     /// An fgrl role process: its argv from the role's own argument types
-    /// ([`crate::cli`]), so flags are named once.
+    /// ([`crate::roles::args`]), so flags are named once.
     fn child_with(&self, exe: &Path, role: &str, restart: bool, sim: Option<usize>) -> Command {
-        use crate::cli::{PolicyArgs, RoleRun, SimArgs, TrainerArgs};
+        use crate::roles::args::{PolicyArgs, RoleRun, SimArgs, TrainerArgs};
         let run = || RoleRun {
             run_id: self.run_id.clone(),
             config: self.config_path.clone(),
@@ -223,7 +223,7 @@ fn die_with_parent(c: &mut Command) {
 fn die_with_parent(_c: &mut Command) {}
 
 /// A run id from the run name, the process id and the time.
-pub fn default_run_id(cfg: &RunConfig) -> String {
+pub(crate) fn default_run_id(cfg: &RunConfig) -> String {
     let name: String = cfg
         .run
         .name
@@ -282,19 +282,19 @@ fn progress_mark(run_dir: &Path) -> u64 {
 /// Counts a death: `progressed` when the run completed a generation since
 /// the process was last started. Returns the deaths in a row without progress
 /// (a "failed start"), whatever their spacing in time.
-pub fn count_failed_start(failed_starts: &mut usize, progressed: bool) -> usize {
+pub(crate) fn count_failed_start(failed_starts: &mut usize, progressed: bool) -> usize {
     *failed_starts = if progressed { 0 } else { *failed_starts + 1 };
     *failed_starts
 }
 
 /// A process that lived at least this long before it died is started again
 /// at once; one that dies sooner waits [`restart_delay`].
-pub const HEALTHY_UPTIME: Duration = Duration::from_secs(2);
+pub(crate) const HEALTHY_UPTIME: Duration = Duration::from_secs(2);
 
 /// The pause before restarting a process that died soon after it started:
 /// none for the first death within the window, then 0.5 s, doubling up to
 /// 5 s (so a process that dies at once is not restarted in a tight loop).
-pub fn restart_delay(deaths_in_window: usize) -> Duration {
+pub(crate) fn restart_delay(deaths_in_window: usize) -> Duration {
     match deaths_in_window {
         0 | 1 => Duration::ZERO,
         k => Duration::from_millis(500u64 << (k - 2).min(4)).min(Duration::from_secs(5)),
@@ -339,7 +339,7 @@ fn terminate(children: &mut [Running]) {
 /// The run's event file in its folder: JSON lines of the supervisor's and
 /// its processes' events (deaths, restarts, lost simulators, requeues,
 /// refusals), read with [`crate::logging::read_events`].
-pub const LAUNCH_LOG: &str = "launch.log";
+pub(crate) const LAUNCH_LOG: &str = "launch.log";
 
 impl LaunchPlan {
     fn command(&self, exe: &Path, role: Role, restart: bool) -> Command {

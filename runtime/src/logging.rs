@@ -25,7 +25,7 @@ use tracing_subscriber::util::SubscriberInitExt;
 use tracing_subscriber::EnvFilter;
 
 /// Environment variable naming the event file a launched process appends to.
-pub const EVENTS_ENV: &str = "FGRL_EVENTS_FILE";
+pub(crate) const EVENTS_ENV: &str = "FGRL_EVENTS_FILE";
 
 /// The event file, once named (by [`EVENTS_ENV`] or [`write_events_to`]).
 fn sink() -> &'static Mutex<Option<std::fs::File>> {
@@ -61,7 +61,7 @@ pub fn init(process: &str) {
 }
 
 /// From now on, this process's events are also appended to `path`.
-pub fn write_events_to(path: &Path) -> std::io::Result<()> {
+pub(crate) fn write_events_to(path: &Path) -> std::io::Result<()> {
     let file = std::fs::OpenOptions::new()
         .create(true)
         .append(true)

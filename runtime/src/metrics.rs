@@ -17,9 +17,9 @@ use std::path::{Path, PathBuf};
 use serde::{Deserialize, Serialize};
 
 /// Evaluations the "solved" criterion averages over.
-pub const SOLVED_WINDOW: usize = 20;
+pub(crate) const SOLVED_WINDOW: usize = 20;
 /// Mean success over the window above which the task counts as solved.
-pub const SOLVED_THRESHOLD: f64 = 0.95;
+pub(crate) const SOLVED_THRESHOLD: f64 = 0.95;
 
 /// The paper's "solved the task": the running mean of the last
 /// [`SOLVED_WINDOW`] evaluation success rates above [`SOLVED_THRESHOLD`],
@@ -121,7 +121,7 @@ fn num(x: f64) -> String {
 }
 
 /// The metrics file of a run.
-pub struct MetricsCsv {
+pub(crate) struct MetricsCsv {
     file: File,
     #[allow(dead_code)]
     path: PathBuf,
@@ -142,7 +142,11 @@ impl MetricsCsv {
     /// Reopens for appending after keeping only the rows of generations
     /// `< generations_done` (rows written after the checkpoint are dropped,
     /// so a resumed run neither repeats nor loses a generation).
-    pub fn reopen(path: &Path, levels: usize, generations_done: u64) -> std::io::Result<Self> {
+    pub(crate) fn reopen(
+        path: &Path,
+        levels: usize,
+        generations_done: u64,
+    ) -> std::io::Result<Self> {
         let want = header(levels);
         let mut kept = vec![want.clone()];
         if let Ok(f) = File::open(path) {

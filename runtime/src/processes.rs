@@ -25,15 +25,14 @@
 use fgrl_ipc::protocol::MAX_SLOTS;
 
 /// Most simulators (launched and external) one run can have.
-pub const MAX_SEATS: usize = 64;
+pub(crate) const MAX_SEATS: usize = 64;
+use crate::config::processes::NOT_ARGV;
+pub use crate::config::processes::{
+    ExternalCommand, ExternalTable, PolicyTable, ProcessesTable, SimTable, TrainerTable,
+};
 use crate::config::RunConfig;
 
 use std::time::Duration;
-
-/// The roles a process can have.
-pub const ROLES: [&str; 4] = ["sim", "external", "policy", "trainer"];
-/// Keys of the `[processes]` table itself (besides the role tables).
-pub const SUPERVISOR_KEYS: [&str; 2] = ["max_restarts", "restart_window"];
 
 /// A validated process graph.
 #[derive(Clone, Debug, PartialEq)]
@@ -70,7 +69,7 @@ impl ProcessGraph {
     /// True when lanes and launched simulators are pinned: `pin` is on and
     /// the policy has a lane for every core (with fewer, pinning would leave
     /// cores unused).
-    pub fn pins(&self) -> bool {
+    pub(crate) fn pins(&self) -> bool {
         let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
         self.pin && self.policy_threads >= cores
     }
@@ -86,68 +85,9 @@ impl ProcessGraph {
 #[error("process graph: {0}")]
 pub struct GraphError(pub String);
 
-fn field_name(role: &str, key: &str) -> String {
-    if role.is_empty() {
-        format!("processes.{key}")
-    } else {
-        format!("processes.{role}.{key}")
-    }
-}
-
-fn seconds(
-    table: &toml::Table,
-    role: &str,
-    key: &str,
-    default: f64,
-    min: f64,
-) -> Result<f64, GraphError> {
-    let field = field_name(role, key);
-    let v = match table.get(key) {
-        None => default,
-        Some(toml::Value::Integer(i)) => *i as f64,
-        Some(toml::Value::Float(f)) => *f,
-        Some(other) => {
-            return Err(GraphError(format!(
-                "{field} must be a number of seconds, not {}",
-                other.type_str()
-            )))
-        }
-    };
-    if !(v >= min && v.is_finite()) {
-        return Err(GraphError(format!(
-            "{field} must be at least {min} s (is {v})"
-        )));
-    }
-    Ok(v)
-}
-
-fn uint(
-    table: &toml::Table,
-    role: &str,
-    key: &str,
-    default: Option<i64>,
-) -> Result<usize, GraphError> {
-    uint_min(table, role, key, default, 1)
-}
-
-fn uint_min(
-    table: &toml::Table,
-    role: &str,
-    key: &str,
-    default: Option<i64>,
-    min: i64,
-) -> Result<usize, GraphError> {
-    let field = field_name(role, key);
-    let v = match table.get(key) {
-        None => default.ok_or_else(|| GraphError(format!("{field} is missing")))?,
-        Some(toml::Value::Integer(i)) => *i,
-        Some(other) => {
-            return Err(GraphError(format!(
-                "{field} must be an integer, not {}",
-                other.type_str()
-            )))
-        }
-    };
+/// `value` (or `default`) as a count of at least `min`; `field` names it.
+fn count(value: Option<i64>, field: &str, default: i64, min: i64) -> Result<usize, GraphError> {
+    let v = value.unwrap_or(default);
     if v < min {
         return Err(GraphError(format!(
             "{field} must be at least {min} (is {v})"
@@ -156,16 +96,15 @@ fn uint_min(
     Ok(v as usize)
 }
 
-fn known_keys(table: &toml::Table, role: &str, keys: &[&str]) -> Result<(), GraphError> {
-    for k in table.keys() {
-        if !keys.contains(&k.as_str()) {
-            return Err(GraphError(format!(
-                "processes.{role}.{k}: unknown key (known: {})",
-                keys.join(", ")
-            )));
-        }
+/// `value` (or `default`) seconds, at least `min`; `field` names it.
+fn seconds(value: Option<f64>, field: &str, default: f64, min: f64) -> Result<f64, GraphError> {
+    let v = value.unwrap_or(default);
+    if !(v >= min && v.is_finite()) {
+        return Err(GraphError(format!(
+            "{field} must be at least {min} s (is {v})"
+        )));
     }
-    Ok(())
+    Ok(v)
 }
 
 impl ProcessGraph {
@@ -180,86 +119,45 @@ impl ProcessGraph {
         Self::from_table(table)
     }
 
-    /// Checks a `[processes]` table.
-    pub fn from_table(table: &toml::Table) -> Result<Self, GraphError> {
-        let empty = toml::Table::new();
-        let mut roles = std::collections::BTreeMap::new();
-        for (role, v) in table {
-            if SUPERVISOR_KEYS.contains(&role.as_str()) {
-                continue;
-            }
-            if !ROLES.contains(&role.as_str()) {
-                return Err(GraphError(format!(
-                    "processes.{role}: unknown role (known: {}; settings: {})",
-                    ROLES.join(", "),
-                    SUPERVISOR_KEYS.join(", ")
-                )));
-            }
-            let t = v.as_table().ok_or_else(|| {
-                GraphError(format!(
-                    "processes.{role} must be a table ([processes.{role}])"
-                ))
-            })?;
-            roles.insert(role.as_str(), t);
-        }
-        let sim = roles.get("sim").copied().unwrap_or(&empty);
-        let external = roles.get("external").copied().unwrap_or(&empty);
-        known_keys(sim, "sim", &["count", "slots", "timeout"])?;
-        known_keys(external, "external", &["count", "wait", "command"])?;
-        let external_seats = uint_min(external, "external", "count", Some(0), 0)?;
-        let simulators = uint_min(sim, "sim", "count", Some(0), 0)?;
+    /// Checks a `[processes]` table and fills in its defaults.
+    pub(crate) fn from_table(table: &ProcessesTable) -> Result<Self, GraphError> {
+        let sim = table.sim.clone().unwrap_or_default();
+        let external = table.external.clone().unwrap_or_default();
+        let policy = table.policy.clone().unwrap_or_default();
+        let trainer = table.trainer.clone().unwrap_or_default();
+        let external_seats = count(external.count, "processes.external.count", 0, 0)?;
+        let simulators = count(sim.count, "processes.sim.count", 0, 0)?;
         if simulators == 0 && external_seats == 0 {
             return Err(GraphError(
                 "processes.sim.count is missing or 0 and there is no processes.external.count: a run needs at least one simulator".into(),
             ));
         }
-        let slots = if simulators > 0 {
-            uint(sim, "sim", "slots", None)?
-        } else {
-            uint(sim, "sim", "slots", Some(1))?
+        let slots = match sim.slots {
+            None if simulators > 0 => {
+                return Err(GraphError("processes.sim.slots is missing".into()))
+            }
+            slots => count(slots, "processes.sim.slots", 1, 1)?,
         };
         if slots > MAX_SLOTS {
             return Err(GraphError(format!(
                 "processes.sim.slots = {slots} exceeds the protocol's {MAX_SLOTS} slots per simulator; add simulator processes instead"
             )));
         }
-        let sim_timeout = Duration::from_secs_f64(seconds(sim, "sim", "timeout", 30.0, 0.1)?);
-        let wait = seconds(external, "external", "wait", 300.0, 0.0)?;
+        let sim_timeout =
+            Duration::from_secs_f64(seconds(sim.timeout, "processes.sim.timeout", 30.0, 0.1)?);
+        let wait = seconds(external.wait, "processes.external.wait", 300.0, 0.0)?;
         let sim_wait = (wait > 0.0).then(|| Duration::from_secs_f64(wait));
-        let external_command = match external.get("command") {
-            // `--set processes.external.command=none`: the seats stay, for
-            // simulators started by hand (a config's command taken off
-            // without editing the file).
-            None => None,
-            Some(toml::Value::String(s)) if s == "none" => None,
-            Some(toml::Value::Array(a)) => {
-                let words = a
-                    .iter()
-                    .map(|v| v.as_str().map(str::to_string))
-                    .collect::<Option<Vec<_>>>()
-                    .filter(|w| !w.is_empty())
-                    .ok_or_else(|| {
-                        GraphError(
-                            "processes.external.command must be a non-empty array of strings, e.g. [\"python3\", \"sim.py\"]".into(),
-                        )
-                    })?;
-                if external_seats == 0 {
-                    return Err(GraphError(
-                        "processes.external.command is set but processes.external.count is 0"
-                            .into(),
-                    ));
-                }
-                Some(words)
+        let external_command = match external.command {
+            None | Some(ExternalCommand::ByHand) => None,
+            Some(ExternalCommand::Argv(words)) if words.is_empty() => {
+                return Err(GraphError(format!("processes.external.command {NOT_ARGV}")))
             }
-            Some(other) => {
-                return Err(GraphError(format!(
-                    "processes.external.command must be an array of strings, or \"none\" for simulators started by hand, not {}",
-                    match other {
-                        toml::Value::String(s) => format!("the string {s:?}"),
-                        o => o.type_str().to_string(),
-                    }
-                )))
+            Some(ExternalCommand::Argv(_)) if external_seats == 0 => {
+                return Err(GraphError(
+                    "processes.external.command is set but processes.external.count is 0".into(),
+                ))
             }
+            Some(ExternalCommand::Argv(words)) => Some(words),
         };
         if simulators + external_seats > MAX_SEATS {
             return Err(GraphError(format!(
@@ -267,31 +165,25 @@ impl ProcessGraph {
                 simulators + external_seats
             )));
         }
-        let max_restarts = uint_min(table, "", "max_restarts", Some(5), 0)?;
-        let restart_window =
-            Duration::from_secs_f64(seconds(table, "", "restart_window", 60.0, 1.0)?);
-        let policy = roles.get("policy").copied().unwrap_or(&empty);
-        known_keys(policy, "policy", &["threads", "pin"])?;
-        let policy_threads = uint(policy, "policy", "threads", Some(1))?;
-        let pin = match policy.get("pin") {
-            None => true,
-            Some(toml::Value::Boolean(b)) => *b,
-            Some(other) => {
-                return Err(GraphError(format!(
-                    "processes.policy.pin must be true or false, not {}",
-                    other.type_str()
-                )))
-            }
-        };
-        let trainer = roles.get("trainer").copied().unwrap_or(&empty);
-        known_keys(trainer, "trainer", &["policy_wait"])?;
-        let policy_wait =
-            Duration::from_secs_f64(seconds(trainer, "trainer", "policy_wait", 120.0, 1.0)?);
+        let max_restarts = count(table.max_restarts, "processes.max_restarts", 5, 0)?;
+        let restart_window = Duration::from_secs_f64(seconds(
+            table.restart_window,
+            "processes.restart_window",
+            60.0,
+            1.0,
+        )?);
+        let policy_threads = count(policy.threads, "processes.policy.threads", 1, 1)?;
+        let policy_wait = Duration::from_secs_f64(seconds(
+            trainer.policy_wait,
+            "processes.trainer.policy_wait",
+            120.0,
+            1.0,
+        )?);
         Ok(ProcessGraph {
             simulators,
             slots,
             policy_threads,
-            pin,
+            pin: policy.pin.unwrap_or(true),
             sim_timeout,
             external_seats,
             sim_wait,
@@ -306,10 +198,21 @@ impl ProcessGraph {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use serde::Deserialize;
 
-    fn parse(text: &str) -> Result<ProcessGraph, GraphError> {
-        let t: toml::Table = text.parse().unwrap();
-        ProcessGraph::from_table(t.get("processes").unwrap().as_table().unwrap())
+    /// The table through serde as a config reads it, then the graph's checks.
+    fn parse(text: &str) -> Result<ProcessGraph, String> {
+        #[derive(Deserialize)]
+        struct Config {
+            processes: ProcessesTable,
+        }
+        // As `RunConfig::from_toml_str` reads a config: text to a table, then
+        // the table to the typed config.
+        let table: toml::Table = text.parse().map_err(|e| format!("{e}"))?;
+        let c: Config = toml::Value::Table(table)
+            .try_into()
+            .map_err(|e: toml::de::Error| crate::config::name_the_key(&e.to_string()))?;
+        ProcessGraph::from_table(&c.processes).map_err(|e| e.to_string())
     }
 
     #[test]

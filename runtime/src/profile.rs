@@ -94,7 +94,7 @@ pub fn summarize(h: &Histogram<u64>) -> Summary {
 }
 
 /// The merged histogram of `hop` over the processes of `role` (None: all).
-pub fn merged(profiles: &[ProcessProfile], hop: Hop, role: Option<&str>) -> Histogram<u64> {
+pub(crate) fn merged(profiles: &[ProcessProfile], hop: Hop, role: Option<&str>) -> Histogram<u64> {
     let mut m = new_hist();
     for p in profiles.iter().filter(|p| role.is_none_or(|r| p.role == r)) {
         for (h, hist) in &p.hops {
@@ -168,7 +168,7 @@ pub fn report(profiles: &[ProcessProfile]) -> String {
 /// The event windows as Chrome trace-event JSON (`{"traceEvents": [...]}`):
 /// "X" events with `ts`/`dur` in µs from the earliest event, `pid` per
 /// process, `tid` per link or thread, and "M" events naming them.
-pub fn chrome_trace(profiles: &[ProcessProfile]) -> Value {
+pub(crate) fn chrome_trace(profiles: &[ProcessProfile]) -> Value {
     let t0 = profiles
         .iter()
         .flat_map(|p| p.events.iter().map(|e| e.start_ns))
@@ -237,7 +237,7 @@ pub fn profile_cmd(run_dir: &Path, trace: Option<&Path>) -> anyhow::Result<(Stri
 }
 
 /// Cost of one counter update with its clock read (ns), measured over `n` records.
-pub fn record_cost_ns(n: u64) -> f64 {
+pub(crate) fn record_cost_ns(n: u64) -> f64 {
     let mut p = Profiler::new("bench", 0, None);
     let t0 = std::time::Instant::now();
     let mut last = now_ns();

@@ -209,7 +209,7 @@ fn convex_hull(mut pts: Vec<(f64, f64)>) -> Vec<(f64, f64)> {
 }
 
 /// The 2-D outline of geom `g` at its pose (None for the ground).
-pub fn shape2(geom: &Geom, pos: &[f64; 3], mat: &[f64; 9]) -> Option<Shape2> {
+pub(crate) fn shape2(geom: &Geom, pos: &[f64; 3], mat: &[f64; 9]) -> Option<Shape2> {
     let c = project(pos);
     let along = |half: f64| {
         let z = axis(mat, 2);
@@ -293,7 +293,7 @@ pub fn frame(geoms: &[Geom], pose: &Pose, x: f64) -> Frame {
 /// A colour per limb chain: the torso dark, each chain hanging from it
 /// (a leg, an arm) its own hue, so that left and right can be told apart
 /// in the side view where they overlap.
-pub fn limb_colours(geoms: &[Geom], parents: &[usize]) -> Vec<(u8, u8, u8)> {
+pub(crate) fn limb_colours(geoms: &[Geom], parents: &[usize]) -> Vec<(u8, u8, u8)> {
     const TORSO: (u8, u8, u8) = (60, 60, 70);
     const PALETTE: [(u8, u8, u8); 6] = [
         (31, 119, 180),

@@ -52,7 +52,7 @@ impl EnvPrototype {
         })
     }
     /// True for simulators outside fgrl, whose environments only run there.
-    pub fn is_external(&self) -> bool {
+    pub(crate) fn is_external(&self) -> bool {
         matches!(self, EnvPrototype::External(_))
     }
     /// A fresh environment slot.
@@ -60,7 +60,7 @@ impl EnvPrototype {
     /// # Panics
     /// For an external environment (check [`EnvPrototype::is_external`]):
     /// it runs in another process.
-    pub fn instantiate(&self) -> Box<dyn Env> {
+    pub(crate) fn instantiate(&self) -> Box<dyn Env> {
         match self {
             EnvPrototype::External(s) => panic!(
                 "environment {:?} is external: it runs in a simulator process, not in fgrl",
@@ -82,9 +82,17 @@ impl EnvPrototype {
     }
 }
 
+/// Builds the environment prototype and the policy for a config.
+pub fn build_parts(config: &RunConfig) -> Result<(EnvPrototype, Policy), SetupError> {
+    let proto = EnvPrototype::new(&config.env)?;
+    let hierarchy = build_hierarchy(config, &proto)?;
+    let policy = Policy::new(&config.model, proto.spec(), hierarchy)?;
+    Ok((proto, policy))
+}
+
 /// Builds the hierarchy the config asks for over the environment's agent graph
 /// (`None` for flat models, which do not use one).
-pub fn build_hierarchy(
+pub(crate) fn build_hierarchy(
     config: &RunConfig,
     env: &EnvPrototype,
 ) -> Result<Option<Hierarchy>, SetupError> {
@@ -132,7 +140,7 @@ pub struct EpisodeResult {
 }
 
 /// What [`Slot::run_episode_observed`] shows after the reset and after each step.
-pub struct StepView<'a> {
+pub(crate) struct StepView<'a> {
     /// Index of the step just taken; `None` right after the reset.
     pub step: Option<u64>,
     /// The environment, in the state after the step.
@@ -151,7 +159,7 @@ pub struct StepView<'a> {
 
 /// What an episode does after a step ([`EpisodeCursor::record`]).
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
-pub enum Next {
+pub(crate) enum Next {
     /// It goes on: compute the next actions ([`EpisodeCursor::act`]).
     Act,
     /// It is over: its returns are final.
@@ -166,7 +174,7 @@ pub enum Next {
 /// then per step [`EpisodeCursor::act`] → the environment steps →
 /// [`EpisodeCursor::record`] with the observation after the step, until
 /// `record` says [`Next::Done`].
-pub struct EpisodeCursor {
+pub(crate) struct EpisodeCursor {
     state: PolicyState,
     returns: LevelReturns,
     r_int: Vec<f32>,
@@ -184,7 +192,7 @@ impl EpisodeCursor {
 
     /// Starts an episode: returns and intrinsic rewards zeroed, the policy
     /// state reset.
-    pub fn begin(&mut self, policy: &Policy) {
+    pub(crate) fn begin(&mut self, policy: &Policy) {
         self.returns.clear();
         self.r_int.fill(0.0);
         policy.reset(&mut self.state);
@@ -272,7 +280,7 @@ impl Slot {
 
     /// [`Slot::run_episode`], showing `observe` the state after the reset and
     /// after every step (for trajectories; a no-op closure costs nothing).
-    pub fn run_episode_observed(
+    pub(crate) fn run_episode_observed(
         &mut self,
         policy: &Policy,
         params: &[&[f32]],

@@ -21,7 +21,7 @@ pub fn default_dir(cfg: &RunConfig) -> PathBuf {
 }
 
 /// `YYYYMMDD-HHMMSS` of a Unix time in UTC (proleptic Gregorian calendar).
-pub fn utc_stamp(unix_secs: u64) -> String {
+pub(crate) fn utc_stamp(unix_secs: u64) -> String {
     let (days, rem) = (unix_secs / 86_400, unix_secs % 86_400);
     let (y, m, d) = civil_from_days(days as i64);
     format!(

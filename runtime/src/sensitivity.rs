@@ -312,7 +312,7 @@ fn change_at(
 
 /// Bisection on ln σ in [1e-4, 4] for the σ whose change is `target`
 /// (none if even σ = 4 stays below it).
-pub fn sigma_for(mut change: impl FnMut(f64) -> f64, target: f64) -> Option<f64> {
+pub(crate) fn sigma_for(mut change: impl FnMut(f64) -> f64, target: f64) -> Option<f64> {
     let (mut lo, mut hi) = (1e-4f64.ln(), 4f64.ln());
     if change(hi.exp()) < target {
         return None;

@@ -84,7 +84,7 @@ fn masked_crc(bytes: &[u8]) -> u32 {
 }
 
 /// The event folder of a run.
-pub fn event_dir(run_dir: &Path) -> PathBuf {
+pub(crate) fn event_dir(run_dir: &Path) -> PathBuf {
     run_dir.join("tensorboard")
 }
 
@@ -141,7 +141,7 @@ fn scalars_of_row(table: &MetricsTable, row: &[f64]) -> Vec<(String, f64)> {
 }
 
 /// An open event file.
-pub struct EventWriter {
+pub(crate) struct EventWriter {
     file: BufWriter<File>,
     path: PathBuf,
 }

@@ -33,7 +33,7 @@ use fgrl_ipc::seeds::mix_seed;
 /// Format name in the header line.
 pub const FORMAT: &str = "fgrl-trajectory";
 /// Format version in the header line.
-pub const VERSION: u32 = 1;
+pub(crate) const VERSION: u32 = 1;
 /// Names of the per-step fields, in order.
 pub const FIELDS: [&str; 9] = [
     "t",

@@ -87,6 +87,23 @@ fn spawn_group(mut c: Command) -> Child {
         .unwrap()
 }
 
+/// A clustering FGNN run (`seed`, `generations`, `population`) trained in
+/// one process into `dir/train` (the figures a cluster run must equal),
+/// and `fgrl cluster` of the same run started into `dir/cluster` on a free
+/// port: the trainer and its port.
+fn reference_and_trainer(
+    seed: u64,
+    generations: u64,
+    population: usize,
+    dir: &Path,
+) -> (Child, u16) {
+    let cfg = config("clustering/fgnn.toml");
+    let sets = clustering(seed, generations, population);
+    train(&cfg, &sets, &dir.join("train"));
+    let port = free_port();
+    (trainer(&cfg, &sets, port, &dir.join("cluster")), port)
+}
+
 fn trainer(cfg: &Path, sets: &[String], port: u16, out: &Path) -> Child {
     let mut c = Command::new(FGRL);
     c.arg("cluster")
@@ -242,11 +259,7 @@ fn stderr_of(c: &mut Child) -> String {
 fn two_hosts_train_clustering_like_train() {
     let tmp = tempfile::tempdir().unwrap();
     let d = |n: &str| tmp.path().join(n);
-    let cfg = config("clustering/fgnn.toml");
-    let sets = clustering(5, 3, 8);
-    train(&cfg, &sets, &d("train"));
-    let port = free_port();
-    let t = trainer(&cfg, &sets, port, &d("cluster"));
+    let (t, port) = reference_and_trainer(5, 3, 8, tmp.path());
     let a = host(port, TOKEN, "a", &d("host-a"));
     let b = host(port, TOKEN, "b", &d("host-b"));
     ok(finish(t, 240, "trainer"), "trainer");
@@ -345,11 +358,7 @@ fn a_wrong_token_is_refused_and_named() {
 fn a_host_killed_mid_run_leaves_the_figures_unchanged() {
     let tmp = tempfile::tempdir().unwrap();
     let d = |n: &str| tmp.path().join(n);
-    let cfg = config("clustering/fgnn.toml");
-    let sets = clustering(7, 30, 16);
-    train(&cfg, &sets, &d("train"));
-    let port = free_port();
-    let t = trainer(&cfg, &sets, port, &d("cluster"));
+    let (t, port) = reference_and_trainer(7, 30, 16, tmp.path());
     let a = host(port, TOKEN, "a", &d("host-a"));
     let b = host(port, TOKEN, "b", &d("host-b"));
     wait_rows(&d("cluster"), 3, 240);
@@ -389,11 +398,7 @@ fn a_host_killed_mid_run_leaves_the_figures_unchanged() {
 fn a_host_joining_late_takes_parts_with_the_figures_unchanged() {
     let tmp = tempfile::tempdir().unwrap();
     let d = |n: &str| tmp.path().join(n);
-    let cfg = config("clustering/fgnn.toml");
-    let sets = clustering(9, 40, 16);
-    train(&cfg, &sets, &d("train"));
-    let port = free_port();
-    let t = trainer(&cfg, &sets, port, &d("cluster"));
+    let (t, port) = reference_and_trainer(9, 40, 16, tmp.path());
     let a = host(port, TOKEN, "a", &d("host-a"));
     wait_rows(&d("cluster"), 3, 240);
     let b = host(port, TOKEN, "b", &d("host-b"));
@@ -425,11 +430,7 @@ fn a_host_joining_late_takes_parts_with_the_figures_unchanged() {
 fn a_trainer_killed_and_resumed_is_rejoined_and_every_generation_appears_once() {
     let tmp = tempfile::tempdir().unwrap();
     let d = |n: &str| tmp.path().join(n);
-    let cfg = config("clustering/fgnn.toml");
-    let sets = clustering(11, 30, 16);
-    train(&cfg, &sets, &d("train"));
-    let port = free_port();
-    let t = trainer(&cfg, &sets, port, &d("cluster"));
+    let (t, port) = reference_and_trainer(11, 30, 16, tmp.path());
     let a = host(port, TOKEN, "a", &d("host-a"));
     let b = host(port, TOKEN, "b", &d("host-b"));
     wait_rows(&d("cluster"), 3, 240);

@@ -115,7 +115,7 @@ fn missing_and_malformed_configs_and_keys() {
     let o = out.to_str().unwrap();
     expect(
         &["train", c, "--set", "run.bogus=1", "--out", o],
-        "unknown field `bogus`",
+        "run.bogus: unknown field `bogus`",
     );
     expect(
         &["train", c, "--set", "model.kind=xyz", "--out", o],
@@ -130,7 +130,10 @@ fn missing_and_malformed_configs_and_keys() {
     std::fs::write(&bad_key, text.replacen("[run]", "[run]\nbogus = 1", 1)).unwrap();
     expect(
         &["train", bad_key.to_str().unwrap(), "--out", o],
-        &format!("config {}: unknown field `bogus`", bad_key.display()),
+        &format!(
+            "config {}: run.bogus: unknown field `bogus`",
+            bad_key.display()
+        ),
     );
     let malformed = tmp.path().join("malformed.toml");
     std::fs::write(&malformed, "run = [\n").unwrap();

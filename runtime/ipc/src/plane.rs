@@ -567,7 +567,7 @@ impl Waiter {
     /// Blocks until one of `listeners` has an event, `tick` passed or a
     /// termination signal arrived ([`IpcError::Stopped`]).
     pub fn wait(&self, listeners: &[&Listener<Svc>], tick: Duration) -> Result<Wake, IpcError> {
-        Ok(match self.wait_which(listeners, tick)? {
+        Ok(match self.wait_which(listeners.iter().copied(), tick)? {
             0 => Wake::Tick,
             _ => Wake::Event,
         })
@@ -578,9 +578,9 @@ impl Waiter {
     /// count as woken whenever any is); 0 when the tick passed. A receiver
     /// whose bit is clear has nothing new (its next sample wakes the next
     /// wait), so a process with many channels only looks at the woken ones.
-    pub fn wait_which(
+    pub fn wait_which<'l>(
         &self,
-        listeners: &[&Listener<Svc>],
+        listeners: impl IntoIterator<Item = &'l Listener<Svc>>,
         tick: Duration,
     ) -> Result<u128, IpcError> {
         if SignalHandler::termination_requested() {
@@ -588,9 +588,9 @@ impl Waiter {
         }
         let mut fds = self.fds.borrow_mut();
         fds.clear();
-        fds.extend(listeners.iter().map(|l| libc::pollfd {
-            // SAFETY: the descriptor is only read for this call, while
-            // `listeners` borrows its listener, which owns and keeps it open.
+        fds.extend(listeners.into_iter().map(|l| libc::pollfd {
+            // SAFETY: the descriptor is only read for this call, while the
+            // caller's borrow `'l` keeps its listener, which owns it, open.
             fd: unsafe { l.file_descriptor().native_handle() },
             events: libc::POLLIN,
             revents: 0,

@@ -40,7 +40,7 @@ use fgrl_sim::{Env, EnvSpec, EpisodeStats, StepOutcome};
 
 /// Soak length when `--seconds` is left at its default (3 s is a throughput
 /// window, not a soak).
-pub const DEFAULT_SECONDS: f64 = 60.0;
+pub(crate) const DEFAULT_SECONDS: f64 = 60.0;
 
 /// Overrides of the soaked run (and of the undisturbed one).
 fn chaos_sets(generations: u64) -> Vec<String> {
@@ -118,7 +118,7 @@ fn metrics_rows(dir: &Path) -> Vec<String> {
 }
 
 /// Runs the suite.
-pub fn chaos_suite(opts: &ClusteringBench, log: &mut BenchLog) -> anyhow::Result<()> {
+pub(crate) fn chaos_suite(opts: &ClusteringBench, log: &mut BenchLog) -> anyhow::Result<()> {
     let seconds = if opts.seconds == 3.0 {
         DEFAULT_SECONDS
     } else {

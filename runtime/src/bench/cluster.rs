@@ -30,7 +30,7 @@ use crate::processes::ProcessGraph;
 use fgrl_ipc::profiler::Hop;
 
 /// Back-to-back pairs measured.
-pub const PAIRS: usize = 3;
+pub(crate) const PAIRS: usize = 3;
 const TOKEN: &str = "fgrl-bench-cluster";
 
 /// Steady-state env steps per second of a finished run (generations 1..).
@@ -119,7 +119,7 @@ fn hop_ms(run: &Path, hop: Hop) -> anyhow::Result<(f64, f64)> {
 }
 
 /// The suite.
-pub fn cluster_suite(opts: &ClusteringBench, log: &mut BenchLog) -> anyhow::Result<()> {
+pub(crate) fn cluster_suite(opts: &ClusteringBench, log: &mut BenchLog) -> anyhow::Result<()> {
     let sets = vec![
         format!("run.generations={}", opts.generations.max(2)),
         "run.threads=1".to_string(),

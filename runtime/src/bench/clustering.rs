@@ -14,7 +14,10 @@ use crate::train::{build_parts, Experiment};
 
 /// `fgrl bench clustering`: environment steps of the episode loop at the
 /// initial means, per wall second and per CPU second of its threads.
-pub fn clustering_throughput(opts: &ClusteringBench, log: &mut BenchLog) -> anyhow::Result<()> {
+pub(crate) fn clustering_throughput(
+    opts: &ClusteringBench,
+    log: &mut BenchLog,
+) -> anyhow::Result<()> {
     let config = RunConfig::load(opts.config, &[])?;
     let (proto, policy) = build_parts(&config)?;
     let means = crate::train::initial_means(&config, &policy)?;
@@ -82,7 +85,10 @@ pub fn clustering_throughput(opts: &ClusteringBench, log: &mut BenchLog) -> anyh
 
 /// Seconds per generation of a whole training run (ask, episodes, tell,
 /// evaluation).
-pub fn clustering_generations(opts: &ClusteringBench, log: &mut BenchLog) -> anyhow::Result<()> {
+pub(crate) fn clustering_generations(
+    opts: &ClusteringBench,
+    log: &mut BenchLog,
+) -> anyhow::Result<()> {
     let mut config = RunConfig::load(opts.config, &[])?;
     config.run.generations = Some(opts.generations);
     config.run.max_env_steps = None;
@@ -131,7 +137,7 @@ pub fn clustering_generations(opts: &ClusteringBench, log: &mut BenchLog) -> any
 
 /// `fgrl bench cmaes`: ask and tell times of separable and full CMA-ES at
 /// the parameter counts of the paper's models.
-pub fn cmaes_suite(opts: &ClusteringBench, log: &mut BenchLog) -> anyhow::Result<()> {
+pub(crate) fn cmaes_suite(opts: &ClusteringBench, log: &mut BenchLog) -> anyhow::Result<()> {
     for &n in &[2733usize, 5519, 12700] {
         for (model, tag) in [
             (CovarianceModel::Separable, "separable"),

@@ -33,11 +33,11 @@ use crate::metrics::median;
 use crate::metrics::without_timing;
 
 /// Simulator kills timed.
-pub const SIM_KILLS: usize = 6;
+pub(crate) const SIM_KILLS: usize = 6;
 /// Policy kills timed.
-pub const POLICY_KILLS: usize = 3;
+pub(crate) const POLICY_KILLS: usize = 3;
 /// Time between kills.
-pub const KILL_EVERY: Duration = Duration::from_millis(2500);
+pub(crate) const KILL_EVERY: Duration = Duration::from_millis(2500);
 
 struct Watched {
     child: Child,
@@ -122,36 +122,78 @@ fn launch(config: &Path, sets: &[String], dir: &Path, err: &Path) -> anyhow::Res
     })
 }
 
-/// Runs the suite.
-pub fn faults_suite(opts: &ClusteringBench, log: &mut BenchLog) -> anyhow::Result<()> {
-    let tmp = tempfile::tempdir()?;
-    let kills = SIM_KILLS + POLICY_KILLS;
-    // Long enough for every kill, with room after the last one.
+/// Generations for a run long enough for every kill, with room after the
+/// last one: seconds per generation from a probe run's own figures, the
+/// first generation left out (its process time includes start-up, and its
+/// first generation warms up: either makes the runs too short for every
+/// kill), with half as many generations again as margin for the kills' cost.
+fn generations_for_kills(opts: &ClusteringBench, tmp: &Path, kills: usize) -> anyhow::Result<u64> {
     let span = KILL_EVERY.as_secs_f64() * (kills as f64 + 2.0);
     let probe_sets = vec![
         "run.generations=3".to_string(),
         "processes.sim.count=2".into(),
         "run.checkpoint_every=1000".into(),
     ];
-    let probe = tmp.path().join("probe");
-    let mut w = launch(
-        opts.config,
-        &probe_sets,
-        &probe,
-        &tmp.path().join("probe.err"),
-    )?;
+    let probe = tmp.join("probe");
+    let mut w = launch(opts.config, &probe_sets, &probe, &tmp.join("probe.err"))?;
     let st = w.child.wait()?;
     if !st.success() {
         bail!("fgrl launch {}: {st}\n{}", opts.config.display(), w.text());
     }
-    // Seconds per generation from the probe's own figures, the first
-    // generation left out (its process time includes start-up, and its first
-    // generation warms up: either makes the runs too short for every kill),
-    // with half as many generations again as margin for the kills' cost.
     let walls = metrics_column(&probe, "wall_seconds")?;
     let later = &walls[1.min(walls.len())..];
     let per_gen = later.iter().sum::<f64>() / later.len().max(1) as f64;
-    let generations = ((1.5 * span / per_gen.max(1e-3)).ceil() as u64).max(10);
+    Ok(((1.5 * span / per_gen.max(1e-3)).ceil() as u64).max(10))
+}
+
+/// What the kills of a run measured, in ms from each kill.
+#[derive(Default)]
+struct KillTimes {
+    /// Until the policy reported a killed simulator lost.
+    detect: Vec<f64>,
+    /// Until the killed simulator's seat joined again.
+    recover: Vec<f64>,
+    /// Until both simulators joined a restarted policy process.
+    policy_recover: Vec<f64>,
+}
+
+/// Kills `kills` processes of the launched run `w`, one every
+/// [`KILL_EVERY`]: first simulators (alternating seats), then the policy.
+fn kill_in_turn(w: &mut Watched, kills: usize) -> anyhow::Result<KillTimes> {
+    let mut t = KillTimes::default();
+    for k in 0..kills {
+        std::thread::sleep(KILL_EVERY);
+        if w.child.try_wait()?.is_some() {
+            break;
+        }
+        let from = w.events().len();
+        let t0 = Instant::now();
+        if k < SIM_KILLS {
+            let i = (k % 2).to_string();
+            w.kill(&["sim", "--index", &i, "--managed"])?;
+            let seat = k as u64 % 2;
+            let lost = |e: &[LoggedEvent]| e.iter().any(|e| e.kind() == Some("lost_simulator"));
+            if let Some(ms) = w.wait_for(from, t0, lost)? {
+                t.detect.push(ms);
+            }
+            if let Some(ms) = w.wait_for(from, t0, |e| joined(e, Some(seat)) >= 1)? {
+                t.recover.push(ms);
+            }
+        } else {
+            w.kill(&["policy"])?;
+            if let Some(ms) = w.wait_for(from, t0, |e| joined(e, None) >= 2)? {
+                t.policy_recover.push(ms);
+            }
+        }
+    }
+    Ok(t)
+}
+
+/// Runs the suite.
+pub(crate) fn faults_suite(opts: &ClusteringBench, log: &mut BenchLog) -> anyhow::Result<()> {
+    let tmp = tempfile::tempdir()?;
+    let kills = SIM_KILLS + POLICY_KILLS;
+    let generations = generations_for_kills(opts, tmp.path(), kills)?;
     let sets = vec![
         format!("run.generations={generations}"),
         "processes.sim.count=2".into(),
@@ -180,32 +222,11 @@ pub fn faults_suite(opts: &ClusteringBench, log: &mut BenchLog) -> anyhow::Resul
     let t_start = Instant::now();
     w.wait_for(0, t_start, |e| joined(e, None) >= 2)?
         .context("the simulators never joined")?;
-    let (mut detect, mut recover, mut policy_recover) = (vec![], vec![], vec![]);
-    for k in 0..kills {
-        std::thread::sleep(KILL_EVERY);
-        if w.child.try_wait()?.is_some() {
-            break;
-        }
-        let from = w.events().len();
-        let t0 = Instant::now();
-        if k < SIM_KILLS {
-            let i = (k % 2).to_string();
-            w.kill(&["sim", "--index", &i, "--managed"])?;
-            let seat = k as u64 % 2;
-            let lost = |e: &[LoggedEvent]| e.iter().any(|e| e.kind() == Some("lost_simulator"));
-            if let Some(ms) = w.wait_for(from, t0, lost)? {
-                detect.push(ms);
-            }
-            if let Some(ms) = w.wait_for(from, t0, |e| joined(e, Some(seat)) >= 1)? {
-                recover.push(ms);
-            }
-        } else {
-            w.kill(&["policy"])?;
-            if let Some(ms) = w.wait_for(from, t0, |e| joined(e, None) >= 2)? {
-                policy_recover.push(ms);
-            }
-        }
-    }
+    let KillTimes {
+        mut detect,
+        mut recover,
+        mut policy_recover,
+    } = kill_in_turn(&mut w, kills)?;
     let st = w.child.wait()?;
     let faulty_wall = t_start.elapsed().as_secs_f64();
     if !st.success() {

@@ -30,13 +30,13 @@
 use super::suite::{BenchLog, ClusteringBench};
 
 /// The run configs measured when `--config` is a folder.
-pub const SUITE_CONFIGS: [&str; 4] = ["walker", "humanoid", "cheetah", "hopper"];
+pub(crate) const SUITE_CONFIGS: [&str; 4] = ["walker", "humanoid", "cheetah", "hopper"];
 
 /// How many times each loop runs on the workload.
-pub const REPEATS: usize = 3;
+pub(crate) const REPEATS: usize = 3;
 
 /// Runs the MuJoCo suite (needs the `mujoco` feature).
-pub fn mujoco_suite(opts: &ClusteringBench, log: &mut BenchLog) -> anyhow::Result<()> {
+pub(crate) fn mujoco_suite(opts: &ClusteringBench, log: &mut BenchLog) -> anyhow::Result<()> {
     #[cfg(feature = "mujoco")]
     {
         imp::run(opts, log)

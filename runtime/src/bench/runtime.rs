@@ -48,13 +48,13 @@ use fgrl_ipc::protocol::now_ns;
 use fgrl_ipc::{RunNode, Waiter, Wake, LIVENESS_TICK};
 
 /// Payload of one ping or pong, bytes.
-pub const PAYLOAD: usize = 1024;
+pub(crate) const PAYLOAD: usize = 1024;
 /// Round trips timed by the raw ping-pong (after [`WARMUP`]).
-pub const ROUNDS: usize = 5000;
+pub(crate) const ROUNDS: usize = 5000;
 /// Round trips before timing.
-pub const WARMUP: usize = 200;
+pub(crate) const WARMUP: usize = 200;
 /// Back-to-back train / launch pairs for the throughput ratio.
-pub const REPEATS: usize = 5;
+pub(crate) const REPEATS: usize = 5;
 /// Header value that tells the peer to stop.
 const STOP: u64 = u64::MAX;
 
@@ -73,8 +73,49 @@ fn short_run(generations: u64) -> Vec<String> {
     .into()
 }
 
+/// The launched run `run`'s hops against the raw ping-pong (`raw_p50`,
+/// `raw_p99`, in µs): the sim → policy → sim round trip, the policy's
+/// compute, and the transport (the round trip less that batch's compute).
+fn record_latency(
+    log: &mut BenchLog,
+    run: &Path,
+    raw_p50: f64,
+    raw_p99: f64,
+) -> anyhow::Result<()> {
+    let profiles = profile::load_dir(run)?;
+    let rt = profile::summarize(&profile::merged(&profiles, Hop::RoundTrip, Some("sim")));
+    log.record("runtime.sim_policy_sim_us.p50", rt.p50, "us");
+    log.record("runtime.sim_policy_sim_us.p99", rt.p99, "us");
+    let compute = profile::summarize(&profile::merged(
+        &profiles,
+        Hop::PolicyCompute,
+        Some("policy"),
+    ));
+    log.record("runtime.policy_compute_us.p50", compute.p50, "us");
+    // Per batch: the round trip less that batch's compute.
+    let transport = profile::summarize(&profile::merged(&profiles, Hop::Transport, Some("sim")));
+    log.record("runtime.transport_us.p50", transport.p50, "us");
+    log.record("runtime.transport_us.p99", transport.p99, "us");
+    log.record(
+        "runtime.transport_over_raw.p50",
+        transport.p50 / raw_p50,
+        "x (round trip less the policy's compute of the same batch, over the raw ping-pong; target <= 2)",
+    );
+    log.record(
+        "runtime.transport_over_raw.p99",
+        transport.p99 / raw_p99,
+        "x (the same at p99, over the raw ping-pong's p99)",
+    );
+    log.record(
+        "runtime.sim_policy_sim_over_raw.p50",
+        rt.p50 / raw_p50,
+        "x (whole round trip, policy compute included)",
+    );
+    Ok(())
+}
+
 /// Runs the suite.
-pub fn runtime_suite(opts: &ClusteringBench, log: &mut BenchLog) -> anyhow::Result<()> {
+pub(crate) fn runtime_suite(opts: &ClusteringBench, log: &mut BenchLog) -> anyhow::Result<()> {
     log.record(
         "runtime.profile.record_ns",
         profile::record_cost_ns(1_000_000),
@@ -112,35 +153,7 @@ pub fn runtime_suite(opts: &ClusteringBench, log: &mut BenchLog) -> anyhow::Resu
         .map(|(l, t)| l / t)
         .collect();
     let ratio_median = crate::metrics::median(&mut ratios); // sorts them
-    let profiles = profile::load_dir(&tmp.path().join("launch0"))?;
-    let rt = profile::summarize(&profile::merged(&profiles, Hop::RoundTrip, Some("sim")));
-    log.record("runtime.sim_policy_sim_us.p50", rt.p50, "us");
-    log.record("runtime.sim_policy_sim_us.p99", rt.p99, "us");
-    let compute = profile::summarize(&profile::merged(
-        &profiles,
-        Hop::PolicyCompute,
-        Some("policy"),
-    ));
-    log.record("runtime.policy_compute_us.p50", compute.p50, "us");
-    // Per batch: the round trip less that batch's compute.
-    let transport = profile::summarize(&profile::merged(&profiles, Hop::Transport, Some("sim")));
-    log.record("runtime.transport_us.p50", transport.p50, "us");
-    log.record("runtime.transport_us.p99", transport.p99, "us");
-    log.record(
-        "runtime.transport_over_raw.p50",
-        transport.p50 / raw_p50,
-        "x (round trip less the policy's compute of the same batch, over the raw ping-pong; target <= 2)",
-    );
-    log.record(
-        "runtime.transport_over_raw.p99",
-        transport.p99 / raw_p99,
-        "x (the same at p99, over the raw ping-pong's p99)",
-    );
-    log.record(
-        "runtime.sim_policy_sim_over_raw.p50",
-        rt.p50 / raw_p50,
-        "x (whole round trip, policy compute included)",
-    );
+    record_latency(log, &tmp.path().join("launch0"), raw_p50, raw_p99)?;
     log.record("runtime.train_env_steps_per_second", train_best, "steps/s");
     log.record(
         "runtime.launch_env_steps_per_second",
@@ -450,7 +463,7 @@ fn bench_run_id() -> String {
 }
 
 /// Times `rounds` 1 KiB ping-pong round trips with a peer process.
-pub fn raw_ping_pong(rounds: usize) -> anyhow::Result<Histogram<u64>> {
+pub(crate) fn raw_ping_pong(rounds: usize) -> anyhow::Result<Histogram<u64>> {
     let run_id = bench_run_id();
     let node = RunNode::open(&run_id, "bench")?;
     let pong_rx = node.receiver::<u8, u64>("pong")?;

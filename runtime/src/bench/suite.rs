@@ -7,7 +7,7 @@ use std::path::Path;
 use serde_json::json;
 
 /// Collects bench records, prints each as it comes and writes them all at the end.
-pub struct BenchLog {
+pub(crate) struct BenchLog {
     lines: Vec<String>,
 }
 

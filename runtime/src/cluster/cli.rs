@@ -16,14 +16,15 @@ use super::{ClusterConfig, ClusterError};
 use crate::config::RunConfig;
 use crate::exit;
 use crate::launch::{default_run_id, launch, LaunchPlan, WorkerCommand};
+use crate::roles::args::RoleRun;
 use crate::train::{Experiment, TrainError};
 
 /// The file of a cluster run folder that keeps the run id (a restarted
 /// trainer keeps it, so that its hosts re-join).
-pub const RUN_ID_FILE: &str = "cluster-run-id";
+pub(crate) const RUN_ID_FILE: &str = "cluster-run-id";
 /// The file of a host's folder that names the host's own run id (its
 /// iceoryx2 resources).
-pub const LOCAL_RUN_ID_FILE: &str = "local-run-id";
+pub(crate) const LOCAL_RUN_ID_FILE: &str = "local-run-id";
 
 /// `fgrl cluster`: train with the episodes on worker hosts.
 #[derive(clap::Args, Debug)]
@@ -95,18 +96,10 @@ pub struct HostArgs {
 /// `fgrl host-worker`: the serving process `fgrl host` starts.
 #[derive(clap::Args, Debug)]
 pub struct HostWorkerArgs {
-    /// The host's own run id.
-    #[arg(long)]
-    pub run_id: String,
-    /// The run's config as the host wrote it.
-    #[arg(long)]
-    pub config: PathBuf,
-    /// Overrides.
-    #[arg(long = "set", value_name = "KEY=VALUE")]
-    pub set: Vec<String>,
-    /// Profile folder.
-    #[arg(long)]
-    pub profile_dir: Option<PathBuf>,
+    /// The host's own run (its run id, the run's config as the host wrote
+    /// it, overrides, profile folder), as every role process takes it.
+    #[command(flatten)]
+    pub run: RoleRun,
     /// The trainer's endpoint.
     #[arg(long)]
     pub connect: String,
@@ -308,13 +301,13 @@ pub fn host_cmd(a: HostArgs) -> Result<i32> {
 
 /// `fgrl host-worker`.
 pub fn host_worker_cmd(a: HostWorkerArgs) -> Result<i32> {
-    let config = RunConfig::load(&a.config, &a.set)?;
+    let config = RunConfig::load(&a.run.config, &a.run.set)?;
     let mut cluster = cluster_table(a.cluster_config.as_deref())?;
     cluster.connect = a.connect.clone();
     let host = u64::from_str_radix(&a.host_id, 16).context("--host-id: 16 hex digits")?;
     let token = std::env::var("FGRL_CLUSTER_TOKEN").unwrap_or_default();
     let plan = WorkerPlan {
-        local_run_id: a.run_id,
+        local_run_id: a.run.run_id,
         config,
         cluster,
         me: HostIdentity {
@@ -324,7 +317,7 @@ pub fn host_worker_cmd(a: HostWorkerArgs) -> Result<i32> {
             run_id: Some(a.cluster_run),
             slots: a.slots,
         },
-        profile_dir: a.profile_dir,
+        profile_dir: a.run.profile_dir,
     };
     match serve(plan) {
         Ok(()) => Ok(exit::OK),

@@ -20,11 +20,11 @@ use std::collections::BTreeMap;
 use std::time::{Duration, Instant};
 
 /// A worker host's id (random, chosen by the host per process).
-pub type HostId = u64;
+pub(crate) type HostId = u64;
 
 /// A contiguous part of a batch.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
-pub struct Part {
+pub(crate) struct Part {
     /// Index of the part in its batch (the order it was cut in).
     pub index: usize,
     /// Evaluation episodes leading the part (only the first part has any).
@@ -45,7 +45,7 @@ impl Part {
 /// What a batch holds: `lead_eval` evaluation episodes, then `num_sets`
 /// parameter sets of `episodes_per_set` episodes each.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
-pub struct BatchShape {
+pub(crate) struct BatchShape {
     /// Evaluation episodes leading the batch.
     pub lead_eval: usize,
     /// Training (or evaluation) sets.
@@ -93,7 +93,7 @@ enum PartState<R> {
 /// The dispatcher of one trainer: the hosts that joined and the parts of
 /// the batch in flight. `R` is one episode's result.
 #[derive(Debug)]
-pub struct Dispatcher<R> {
+pub(crate) struct Dispatcher<R> {
     hosts: BTreeMap<HostId, HostState>,
     shape: Option<BatchShape>,
     parts: Vec<Part>,
@@ -130,8 +130,10 @@ impl<R> Dispatcher<R> {
         self.hosts.keys().copied().collect()
     }
 
-    /// Parts each host finished so far, for the progress log.
-    pub fn parts_done(&self) -> Vec<(HostId, u64)> {
+    /// Parts each host finished so far (not shown anywhere yet: a per-host
+    /// progress view is left to do).
+    #[cfg(test)]
+    pub(crate) fn parts_done(&self) -> Vec<(HostId, u64)> {
         self.hosts.iter().map(|(&h, s)| (h, s.parts_done)).collect()
     }
 
@@ -156,7 +158,7 @@ impl<R> Dispatcher<R> {
     }
 
     /// Something came from `host` (a heartbeat, returns).
-    pub fn heard(&mut self, host: HostId, now: Instant) {
+    pub(crate) fn heard(&mut self, host: HostId, now: Instant) {
         if let Some(h) = self.hosts.get_mut(&host) {
             h.heard = now;
         }
@@ -261,7 +263,7 @@ impl<R> Dispatcher<R> {
 
     /// `host` gives `part` back unfinished (it could not run it, or its
     /// results were not kept): it runs again, on whichever host has room.
-    pub fn requeue(&mut self, host: HostId, part: usize, now: Instant) -> Vec<Command> {
+    pub(crate) fn requeue(&mut self, host: HostId, part: usize, now: Instant) -> Vec<Command> {
         self.heard(host, now);
         if let Some(h) = self.hosts.get_mut(&host) {
             h.in_flight.retain(|&q| q != part);
@@ -281,7 +283,7 @@ impl<R> Dispatcher<R> {
 
     /// The batch's results in job order, once [`finished`](Self::finished);
     /// the batch is over then.
-    pub fn take_results(&mut self) -> Option<Vec<R>> {
+    pub(crate) fn take_results(&mut self) -> Option<Vec<R>> {
         if !self.finished() {
             return None;
         }

@@ -39,7 +39,7 @@ use crate::config::RunConfig;
 
 /// The default endpoint: loopback, so nothing is reachable from another
 /// machine unless the config says so.
-pub const DEFAULT_LISTEN: &str = "tcp/127.0.0.1:7447";
+pub(crate) const DEFAULT_LISTEN: &str = "tcp/127.0.0.1:7447";
 
 /// The `[cluster]` table of a run config (all optional).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -112,7 +112,7 @@ impl Default for ClusterConfig {
 
 impl ClusterConfig {
     /// The `[cluster]` table of `cfg` (defaults without one).
-    pub fn from_run(cfg: &RunConfig) -> Result<Self, ClusterError> {
+    pub(crate) fn from_run(cfg: &RunConfig) -> Result<Self, ClusterError> {
         let c: ClusterConfig = match &cfg.cluster {
             None => ClusterConfig::default(),
             Some(t) => t

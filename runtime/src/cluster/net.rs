@@ -65,7 +65,7 @@ pub fn trainer_session(cfg: &ClusterConfig) -> Result<Session, ClusterError> {
 
 /// A host's session, connecting to `cfg.connect` (retried in the
 /// background, so a trainer that starts later, or again, is reached).
-pub fn host_session(cfg: &ClusterConfig) -> Result<Session, ClusterError> {
+pub(crate) fn host_session(cfg: &ClusterConfig) -> Result<Session, ClusterError> {
     let mut c = base(cfg)?;
     set(&mut c, "listen/endpoints", "[]")?;
     set(
@@ -103,4 +103,4 @@ pub fn host_session(cfg: &ClusterConfig) -> Result<Session, ClusterError> {
 }
 
 /// How long a host waits for the trainer's answer to one join request.
-pub const JOIN_QUERY_TIMEOUT: Duration = Duration::from_secs(3);
+pub(crate) const JOIN_QUERY_TIMEOUT: Duration = Duration::from_secs(3);

@@ -31,13 +31,13 @@ use crate::train::{BatchPhase, EpisodeBatch, EpisodeRunner, TrainError};
 
 /// The file in the run folder that keeps a generated token (so that a
 /// resumed trainer admits the hosts that were started with it).
-pub const TOKEN_FILE: &str = "cluster-token";
+pub(crate) const TOKEN_FILE: &str = "cluster-token";
 /// A parameter value of an explicit set on the wire (a MessagePack `f32`).
 const EXPLICIT_BYTES_PER_VALUE: usize = 5;
 
 /// Per-batch traffic and progress of every host, one JSON line per batch,
 /// in the run's profile folder.
-pub const TRAFFIC_FILE: &str = "cluster.jsonl";
+pub(crate) const TRAFFIC_FILE: &str = "cluster.jsonl";
 
 enum Event {
     Joined {
@@ -68,7 +68,7 @@ struct HostInfo {
 }
 
 /// Runs batches on worker hosts joined over zenoh.
-pub struct ClusterRunner {
+pub(crate) struct ClusterRunner {
     session: Session,
     run_id: String,
     trainer_session: u64,
@@ -98,7 +98,7 @@ pub struct ClusterRunner {
 
 /// The run's token: the config's, else `$FGRL_CLUSTER_TOKEN`, else the one
 /// kept in the run folder, else a new random one (kept there, mode 0600).
-pub fn run_token(cfg: &ClusterConfig, run_dir: &Path) -> Result<String, ClusterError> {
+pub(crate) fn run_token(cfg: &ClusterConfig, run_dir: &Path) -> Result<String, ClusterError> {
     if let Some(t) = &cfg.token {
         return Ok(t.clone());
     }
@@ -162,6 +162,59 @@ fn answer_join(
     }
 }
 
+/// What the hosts of run `run_id` tell the trainer, as [`Event`]s on `tx`:
+/// a host gone (its presence token deleted), returns, heartbeats.
+fn host_feeds(
+    session: &Session,
+    run_id: &str,
+    tx: mpsc::Sender<Event>,
+) -> Result<[zenoh::pubsub::Subscriber<()>; 3], ClusterError> {
+    let net_err = |what: &str, e: zenoh::Error| ClusterError::Net(format!("{what}: {e}"));
+    let gone_tx = tx.clone();
+    let alive = session
+        .liveliness()
+        .declare_subscriber(wire::alive_all(run_id))
+        .callback(move |s| {
+            if s.kind() == SampleKind::Delete {
+                if let Some(h) = wire::host_of_alive(s.key_expr().as_str()) {
+                    gone_tx.send(Event::Gone(h)).ok();
+                }
+            }
+        })
+        .wait()
+        .map_err(|e| net_err("host presence", e))?;
+
+    let ret_tx = tx.clone();
+    let returns = session
+        .declare_subscriber(wire::returns_key(run_id))
+        .callback(move |s| {
+            let bytes = s.payload().to_bytes();
+            match wire::decode::<ReturnsMsg>(&bytes) {
+                Ok(m) => {
+                    let at = wire::unix_ns();
+                    ret_tx
+                        .send(Event::Returns(Box::new(m), bytes.len(), at))
+                        .ok();
+                }
+                Err(e) => tracing::warn!(error = %e, "undecodable returns"),
+            }
+        })
+        .wait()
+        .map_err(|e| net_err("returns", e))?;
+
+    let beat_tx = tx;
+    let beats = session
+        .declare_subscriber(wire::beat_key(run_id))
+        .callback(move |s| {
+            if let Ok(b) = wire::decode::<wire::Beat>(&s.payload().to_bytes()) {
+                beat_tx.send(Event::Beat(b.host)).ok();
+            }
+        })
+        .wait()
+        .map_err(|e| net_err("heartbeats", e))?;
+    Ok([alive, returns, beats])
+}
+
 impl ClusterRunner {
     /// Listens on `cfg.listen` and admits hosts presenting `token` for run
     /// `run_id`; they receive `config_toml` to run their policy and
@@ -207,48 +260,7 @@ impl ClusterRunner {
             .wait()
             .map_err(|e| net_err("join queryable", e))?;
 
-        let gone_tx = tx.clone();
-        let _alive = session
-            .liveliness()
-            .declare_subscriber(wire::alive_all(run_id))
-            .callback(move |s| {
-                if s.kind() == SampleKind::Delete {
-                    if let Some(h) = wire::host_of_alive(s.key_expr().as_str()) {
-                        gone_tx.send(Event::Gone(h)).ok();
-                    }
-                }
-            })
-            .wait()
-            .map_err(|e| net_err("host presence", e))?;
-
-        let ret_tx = tx.clone();
-        let _returns = session
-            .declare_subscriber(wire::returns_key(run_id))
-            .callback(move |s| {
-                let bytes = s.payload().to_bytes();
-                match wire::decode::<ReturnsMsg>(&bytes) {
-                    Ok(m) => {
-                        let at = wire::unix_ns();
-                        ret_tx
-                            .send(Event::Returns(Box::new(m), bytes.len(), at))
-                            .ok();
-                    }
-                    Err(e) => tracing::warn!(error = %e, "undecodable returns"),
-                }
-            })
-            .wait()
-            .map_err(|e| net_err("returns", e))?;
-
-        let beat_tx = tx;
-        let _beats = session
-            .declare_subscriber(wire::beat_key(run_id))
-            .callback(move |s| {
-                if let Ok(b) = wire::decode::<wire::Beat>(&s.payload().to_bytes()) {
-                    beat_tx.send(Event::Beat(b.host)).ok();
-                }
-            })
-            .wait()
-            .map_err(|e| net_err("heartbeats", e))?;
+        let [_alive, _returns, _beats] = host_feeds(&session, run_id, tx)?;
 
         let _token = session
             .liveliness()
@@ -621,9 +633,14 @@ impl EpisodeRunner for ClusterRunner {
         eval: &EpisodeBatch,
         train: &EpisodeBatch,
     ) -> Result<(Vec<EpisodeResult>, Vec<EpisodeResult>), TrainError> {
-        let mut all = self.run_batch(train, Some(eval)).map_err(runner_error)?;
-        let train_results = all.split_off(eval.num_jobs());
-        Ok((all, train_results))
+        if !eval.can_lead(train) {
+            return Err(TrainError::Runner(format!(
+                "an evaluation of generation {} cannot lead the training batch of generation {}",
+                eval.generation, train.generation
+            )));
+        }
+        let all = self.run_batch(train, Some(eval)).map_err(runner_error)?;
+        Ok(eval.split_led(all))
     }
     fn finish(&mut self) {
         self.prof.write();

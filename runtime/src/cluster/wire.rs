@@ -21,48 +21,48 @@ use serde::{Deserialize, Serialize};
 use fgrl_trainer::SamplingRecipe;
 
 /// Goes up with any change of meaning or layout of a message here.
-pub const CLUSTER_PROTOCOL: u32 = 1;
+pub(crate) const CLUSTER_PROTOCOL: u32 = 1;
 
 /// Where hosts ask to join.
-pub const JOIN_KEY: &str = "fgrl/cluster/join";
+pub(crate) const JOIN_KEY: &str = "fgrl/cluster/join";
 
 /// The trainer's presence token of run `run`.
-pub fn trainer_key(run: &str) -> String {
+pub(crate) fn trainer_key(run: &str) -> String {
     format!("fgrl/cluster/{run}/trainer")
 }
 /// Host `host`'s presence token.
-pub fn alive_key(run: &str, host: u64) -> String {
+pub(crate) fn alive_key(run: &str, host: u64) -> String {
     format!("fgrl/cluster/{run}/alive/{host:016x}")
 }
 /// Every host's presence token of run `run`.
-pub fn alive_all(run: &str) -> String {
+pub(crate) fn alive_all(run: &str) -> String {
     format!("fgrl/cluster/{run}/alive/*")
 }
 /// The host id of a presence key.
-pub fn host_of_alive(key: &str) -> Option<u64> {
+pub(crate) fn host_of_alive(key: &str) -> Option<u64> {
     u64::from_str_radix(key.rsplit('/').next()?, 16).ok()
 }
 /// Where host `host` receives parts.
-pub fn part_key(run: &str, host: u64) -> String {
+pub(crate) fn part_key(run: &str, host: u64) -> String {
     format!("fgrl/cluster/{run}/host/{host:016x}/part")
 }
 /// Where the trainer receives returns.
-pub fn returns_key(run: &str) -> String {
+pub(crate) fn returns_key(run: &str) -> String {
     format!("fgrl/cluster/{run}/returns")
 }
 /// Where the trainer receives heartbeats.
-pub fn beat_key(run: &str) -> String {
+pub(crate) fn beat_key(run: &str) -> String {
     format!("fgrl/cluster/{run}/beat")
 }
 
 /// Where the trainer says that the run is over (the hosts stop).
-pub fn bye_key(run: &str) -> String {
+pub(crate) fn bye_key(run: &str) -> String {
     format!("fgrl/cluster/{run}/bye")
 }
 
 /// A host asks to join.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-pub struct Hello {
+pub(crate) struct Hello {
     /// [`CLUSTER_PROTOCOL`] of the host's build.
     pub protocol: u32,
     /// The fgrl layout fingerprint of the host's build (its policy process
@@ -106,7 +106,7 @@ pub enum JoinReply {
 /// The parameters of a part: rebuilt from the generation's distribution,
 /// or given.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-pub enum PartParams {
+pub(crate) enum PartParams {
     /// Rebuild the training sets from the generation's [`SamplingRecipe`];
     /// the leading evaluation (if any) runs the recipe's means.
     Recipe {
@@ -128,7 +128,7 @@ pub enum PartParams {
 
 /// A part of a batch for one host.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-pub struct PartMsg {
+pub(crate) struct PartMsg {
     /// The trainer process's session.
     pub trainer_session: u64,
     /// The batch's sequence number in this trainer process.
@@ -159,7 +159,7 @@ pub struct PartMsg {
 
 /// One episode's outcome.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-pub struct WireReturn {
+pub(crate) struct WireReturn {
     /// Return of each level.
     pub returns: Vec<f64>,
     /// Environment steps.
@@ -174,7 +174,7 @@ pub struct WireReturn {
 
 /// What a host sends back for a part.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-pub struct ReturnsMsg {
+pub(crate) struct ReturnsMsg {
     /// The host.
     pub host: u64,
     /// The trainer session the part came from.
@@ -196,7 +196,7 @@ pub struct ReturnsMsg {
 
 /// A part's outcome.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-pub enum PartOutcome {
+pub(crate) enum PartOutcome {
     /// Every job's result, in job order.
     Done(Vec<WireReturn>),
     /// The host's rebuild of the candidates does not match the trainer's
@@ -208,7 +208,7 @@ pub enum PartOutcome {
 
 /// A host's heartbeat.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-pub struct Beat {
+pub(crate) struct Beat {
     /// The host.
     pub host: u64,
 }
@@ -224,7 +224,7 @@ pub fn decode<T: for<'de> Deserialize<'de>>(b: &[u8]) -> Result<T, String> {
 }
 
 /// FNV-1a over the bits of every value of `sets`, in order.
-pub fn hash_sets<'a>(sets: impl IntoIterator<Item = &'a Vec<Vec<f32>>>) -> u64 {
+pub(crate) fn hash_sets<'a>(sets: impl IntoIterator<Item = &'a Vec<Vec<f32>>>) -> u64 {
     let mut h: u64 = 0xcbf2_9ce4_8422_2325;
     for set in sets {
         for level in set {
@@ -241,7 +241,7 @@ pub fn hash_sets<'a>(sets: impl IntoIterator<Item = &'a Vec<Vec<f32>>>) -> u64 {
 
 /// What the trainer admits: its run id, its token, this build's protocol.
 #[derive(Clone, Debug)]
-pub struct Admission {
+pub(crate) struct Admission {
     /// The run's id.
     pub run_id: String,
     /// The run's token.
@@ -250,7 +250,7 @@ pub struct Admission {
 
 impl Admission {
     /// `None` when `hello` may join; else the refusal, naming what differed.
-    pub fn refuse(&self, hello: &Hello) -> Option<String> {
+    pub(crate) fn refuse(&self, hello: &Hello) -> Option<String> {
         if hello.protocol != CLUSTER_PROTOCOL {
             return Some(format!(
                 "protocol version differs: the host speaks cluster protocol {}, the trainer {CLUSTER_PROTOCOL}",
@@ -288,7 +288,7 @@ fn constant_time_eq(a: &[u8], b: &[u8]) -> bool {
 }
 
 /// Wall-clock ns since the Unix epoch.
-pub fn unix_ns() -> u64 {
+pub(crate) fn unix_ns() -> u64 {
     std::time::SystemTime::now()
         .duration_since(std::time::UNIX_EPOCH)
         .map_or(0, |d| d.as_nanos() as u64)

@@ -30,13 +30,11 @@ pub enum Task {
 
 /// One run read back.
 #[derive(Clone, Debug)]
-pub struct RunData {
+pub(crate) struct RunData {
     /// Folder name (the cell's name in a sweep).
     pub name: String,
     /// Group (cell without seed; the folder name for a lone run).
     pub group: String,
-    /// Its folder.
-    pub dir: PathBuf,
     /// Seed.
     pub seed: u64,
     /// The resolved config.
@@ -66,7 +64,6 @@ impl RunData {
         Ok(RunData {
             group: group.map_or_else(|| name.clone(), str::to_string),
             name,
-            dir: dir.to_path_buf(),
             seed: config.run.seed,
             status: status.map(|s| s.status),
             config,
@@ -97,7 +94,7 @@ impl RunData {
     }
 
     /// The top level's evaluation return per generation.
-    pub fn top_return(&self) -> Vec<f64> {
+    pub(crate) fn top_return(&self) -> Vec<f64> {
         let top = self.metrics.levels().saturating_sub(1);
         self.column(&format!("eval_return_l{top}"))
     }
@@ -107,7 +104,7 @@ impl RunData {
     /// less the top level's (their difference is the scaled intrinsic sum)
     /// over the evaluation's mean episode length. Empty when the run has no
     /// such level or no intrinsic reward.
-    pub fn intrinsic_per_step(&self, l: usize) -> Vec<f64> {
+    pub(crate) fn intrinsic_per_step(&self, l: usize) -> Vec<f64> {
         let levels = self.metrics.levels();
         let rw = &self.config.reward;
         if l + 1 >= levels || !rw.intrinsic || rw.scale == 0.0 {
@@ -141,7 +138,7 @@ impl RunData {
 
     /// True when the run stopped because it was solved (`run.stop_when_solved`):
     /// its curves then hold their last value for the rest of the group.
-    pub fn ended_solved(&self) -> bool {
+    pub(crate) fn ended_solved(&self) -> bool {
         self.config.run.stop_when_solved && {
             let r = self.column("success_running20");
             r.last().is_some_and(|&v| solved(r.len(), v))
@@ -149,7 +146,7 @@ impl RunData {
     }
 
     /// Machine seconds: wall seconds of its generations × its threads.
-    pub fn machine_seconds(&self) -> f64 {
+    pub(crate) fn machine_seconds(&self) -> f64 {
         let threads = match self.config.run.threads {
             0 => std::thread::available_parallelism().map_or(1, |n| n.get()),
             t => t,
@@ -171,7 +168,7 @@ impl RunData {
 
 /// The runs of one group (the seeds of one cell).
 #[derive(Clone, Debug)]
-pub struct Group {
+pub(crate) struct Group {
     /// Group name.
     pub name: String,
     /// Its runs, in sweep order.
@@ -180,13 +177,11 @@ pub struct Group {
 
 /// What a report covers.
 #[derive(Clone, Debug)]
-pub struct Study {
+pub(crate) struct Study {
     /// Title (the sweep's or the run's name).
     pub title: String,
     /// The folder reported on.
     pub dir: PathBuf,
-    /// The paper table to compare with (`clustering`, `mujoco`), if any.
-    pub reference: Option<String>,
     /// Groups, in sweep order.
     pub groups: Vec<Group>,
 }
@@ -221,7 +216,6 @@ impl Study {
             Ok(Study {
                 title: index.name,
                 dir: dir.to_path_buf(),
-                reference: index.reference,
                 groups,
             })
         } else {
@@ -229,14 +223,9 @@ impl Study {
             if run.metrics.rows.is_empty() {
                 return Err(ReportError::Empty(dir.display().to_string()));
             }
-            let reference = match run.task() {
-                Task::Clustering { .. } => Some("clustering".to_string()),
-                Task::Locomotion { .. } => Some("mujoco".to_string()),
-            };
             Ok(Study {
                 title: run.name.clone(),
                 dir: dir.to_path_buf(),
-                reference,
                 groups: vec![Group {
                     name: run.name.clone(),
                     runs: vec![run],
@@ -246,7 +235,7 @@ impl Study {
     }
 
     /// True when every run is a clustering run.
-    pub fn is_clustering(&self) -> bool {
+    pub(crate) fn is_clustering(&self) -> bool {
         self.groups
             .iter()
             .flat_map(|g| &g.runs)
@@ -256,7 +245,7 @@ impl Study {
 
 /// Median, minimum and maximum across seeds at each point of a curve.
 #[derive(Clone, Debug, Default, PartialEq)]
-pub struct Band {
+pub(crate) struct Band {
     /// x of each point.
     pub x: Vec<f64>,
     /// Median across the seeds that have the point.
@@ -285,7 +274,7 @@ fn stats(values: &mut [f64]) -> Option<(f64, f64, f64)> {
 /// solved holds its last value to the group's longest run; other runs count
 /// only where they have a row. Generations where no run has a finite value
 /// are left out.
-pub fn band_by_generation(runs: &[RunData], column: &dyn Fn(&RunData) -> Vec<f64>) -> Band {
+pub(crate) fn band_by_generation(runs: &[RunData], column: &dyn Fn(&RunData) -> Vec<f64>) -> Band {
     let curves: Vec<(Vec<f64>, bool)> =
         runs.iter().map(|r| (column(r), r.ended_solved())).collect();
     let len = curves.iter().map(|(c, _)| c.len()).max().unwrap_or(0);
@@ -313,7 +302,7 @@ pub fn band_by_generation(runs: &[RunData], column: &dyn Fn(&RunData) -> Vec<f64
 /// The across-seed band of `column` against environment steps, on `points`
 /// evenly spaced step counts up to the longest run: each run contributes
 /// its value at the last generation ending at or before the point.
-pub fn band_by_steps(
+pub(crate) fn band_by_steps(
     runs: &[RunData],
     column: &dyn Fn(&RunData) -> Vec<f64>,
     points: usize,
@@ -362,7 +351,7 @@ pub fn band_by_steps(
 
 /// Running mean over the last `window` values (fewer at the start); NaN
 /// values are skipped. `window` 1 returns the curve as it is.
-pub fn running_mean(values: &[f64], window: usize) -> Vec<f64> {
+pub(crate) fn running_mean(values: &[f64], window: usize) -> Vec<f64> {
     (0..values.len())
         .map(|i| {
             let w = &values[(i + 1).saturating_sub(window.max(1))..=i];

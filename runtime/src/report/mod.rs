@@ -86,7 +86,7 @@ struct Metric {
 
 /// Generations the locomotion curves are smoothed over (as the paper's
 /// figures are: a running mean), before the across-seed statistics.
-pub const SMOOTHING: usize = 10;
+pub(crate) const SMOOTHING: usize = 10;
 
 fn success(r: &RunData) -> Vec<f64> {
     r.column("eval_success")

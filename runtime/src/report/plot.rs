@@ -14,7 +14,7 @@ use super::ReportError;
 const FONT: &str = "sans-serif";
 
 /// Registers the embedded font (once) for every plotters drawing.
-pub fn register_font() {
+pub(crate) fn register_font() {
     static DONE: OnceLock<()> = OnceLock::new();
     DONE.get_or_init(|| {
         // DejaVu Sans is a valid TrueType font: registration cannot fail.
@@ -24,7 +24,7 @@ pub fn register_font() {
 
 /// One series of a panel.
 #[derive(Clone, Debug)]
-pub struct Series {
+pub(crate) struct Series {
     /// Legend label (empty: no legend).
     pub label: String,
     /// Its points.
@@ -33,7 +33,7 @@ pub struct Series {
 
 /// One panel.
 #[derive(Clone, Debug)]
-pub struct Panel {
+pub(crate) struct Panel {
     /// Panel title.
     pub title: String,
     /// Its series.
@@ -42,7 +42,7 @@ pub struct Panel {
 
 /// A figure: panels on a grid with shared axis labels.
 #[derive(Clone, Debug)]
-pub struct Figure {
+pub(crate) struct Figure {
     /// File stem (`nmi_vs_generation`).
     pub stem: String,
     /// Title over the grid.
@@ -206,7 +206,7 @@ fn size(fig: &Figure) -> (u32, u32) {
 }
 
 /// Writes `DIR/STEM.svg` and `DIR/STEM.png`; returns both paths.
-pub fn write_figure(dir: &Path, fig: &Figure) -> Result<(PathBuf, PathBuf), ReportError> {
+pub(crate) fn write_figure(dir: &Path, fig: &Figure) -> Result<(PathBuf, PathBuf), ReportError> {
     register_font();
     let dims = size(fig);
     let svg = dir.join(format!("{}.svg", fig.stem));

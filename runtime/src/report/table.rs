@@ -8,7 +8,7 @@ use super::data::{band_by_generation, median, running_mean, Group, RunData, Task
 
 /// Generations the locomotion table's "final return" averages over: one
 /// evaluation of the means is a handful of episodes, too noisy alone.
-pub const FINAL_WINDOW: usize = 10;
+pub(crate) const FINAL_WINDOW: usize = 10;
 
 /// The paper's `tab:clustering`, typed from its source (see results/paper/).
 const PAPER_CLUSTERING: &str = include_str!("../../../results/paper/clustering.csv");
@@ -16,7 +16,7 @@ const PAPER_CLUSTERING: &str = include_str!("../../../results/paper/clustering.c
 const PAPER_MUJOCO: &str = include_str!("../../../results/paper/mujoco.csv");
 
 /// The paper's row name for a run's model: `FGNN`, `FDS (one-step goals)`.
-pub fn paper_model(run: &RunData) -> String {
+pub(crate) fn paper_model(run: &RunData) -> String {
     let m = &run.config.model;
     let name = match m.kind {
         ModelKind::Fgnn => "FGNN",
@@ -39,7 +39,7 @@ pub fn paper_model(run: &RunData) -> String {
 }
 
 /// The paper's (min, max) NMI for a model and (β, N_β), if it has one.
-pub fn paper_clustering(model: &str, beta: usize, n_beta: usize) -> Option<(f64, f64)> {
+pub(crate) fn paper_clustering(model: &str, beta: usize, n_beta: usize) -> Option<(f64, f64)> {
     PAPER_CLUSTERING.lines().skip(1).find_map(|l| {
         let f: Vec<&str> = l.split(',').collect();
         (f.len() == 5 && f[0] == model && f[1] == beta.to_string() && f[2] == n_beta.to_string())
@@ -49,7 +49,7 @@ pub fn paper_clustering(model: &str, beta: usize, n_beta: usize) -> Option<(f64,
 }
 
 /// The paper's maximum return for an agent (its curves' normaliser).
-pub fn paper_max_return(agent: &str) -> Option<f64> {
+pub(crate) fn paper_max_return(agent: &str) -> Option<f64> {
     PAPER_MUJOCO.lines().skip(1).find_map(|l| {
         let (a, v) = l.split_once(',')?;
         (a == agent).then(|| v.trim().parse().ok()).flatten()
@@ -58,7 +58,7 @@ pub fn paper_max_return(agent: &str) -> Option<f64> {
 
 /// One row of the clustering table.
 #[derive(Clone, Debug, PartialEq)]
-pub struct ClusteringRow {
+pub(crate) struct ClusteringRow {
     /// Group name.
     pub group: String,
     /// Paper row name.
@@ -93,7 +93,7 @@ pub struct ClusteringRow {
 
 /// One row of the locomotion table.
 #[derive(Clone, Debug, PartialEq)]
-pub struct LocomotionRow {
+pub(crate) struct LocomotionRow {
     /// Group name.
     pub group: String,
     /// Agent.
@@ -136,7 +136,7 @@ fn common(group: &Group) -> (usize, f64, f64) {
 }
 
 /// The clustering row of a group (None when its runs are not clustering).
-pub fn clustering_row(group: &Group) -> Option<ClusteringRow> {
+pub(crate) fn clustering_row(group: &Group) -> Option<ClusteringRow> {
     let first = group.runs.first()?;
     let Task::Clustering { beta, n_beta } = first.task() else {
         return None;
@@ -190,7 +190,7 @@ pub fn clustering_row(group: &Group) -> Option<ClusteringRow> {
 }
 
 /// The locomotion row of a group.
-pub fn locomotion_row(group: &Group) -> Option<LocomotionRow> {
+pub(crate) fn locomotion_row(group: &Group) -> Option<LocomotionRow> {
     let first = group.runs.first()?;
     let Task::Locomotion { agent } = first.task() else {
         return None;
@@ -266,7 +266,7 @@ fn steps(x: f64) -> String {
 }
 
 /// Header and cells of the clustering table (for markdown, CSV and HTML).
-pub fn clustering_cells(rows: &[ClusteringRow]) -> (Vec<&'static str>, Vec<Vec<String>>) {
+pub(crate) fn clustering_cells(rows: &[ClusteringRow]) -> (Vec<&'static str>, Vec<Vec<String>>) {
     let header = vec![
         "cell",
         "model",
@@ -307,7 +307,7 @@ pub fn clustering_cells(rows: &[ClusteringRow]) -> (Vec<&'static str>, Vec<Vec<S
 }
 
 /// Header and cells of the locomotion table.
-pub fn locomotion_cells(rows: &[LocomotionRow]) -> (Vec<&'static str>, Vec<Vec<String>>) {
+pub(crate) fn locomotion_cells(rows: &[LocomotionRow]) -> (Vec<&'static str>, Vec<Vec<String>>) {
     let header = vec![
         "cell",
         "agent",
@@ -355,7 +355,7 @@ pub fn markdown(header: &[&str], cells: &[Vec<String>]) -> String {
 }
 
 /// The same table as CSV (machine-readable: plain numbers, no formatting).
-pub fn clustering_csv(rows: &[ClusteringRow]) -> String {
+pub(crate) fn clustering_csv(rows: &[ClusteringRow]) -> String {
     let mut s = String::from(
         "cell,model,beta,n_beta,seeds,solved,solved_at_median,final_success,final_nmi_median,nmi_min,nmi_max,paper_nmi_min,paper_nmi_max,generations,env_steps,machine_hours\n",
     );
@@ -391,7 +391,7 @@ pub fn clustering_csv(rows: &[ClusteringRow]) -> String {
 }
 
 /// The locomotion table as CSV.
-pub fn locomotion_csv(rows: &[LocomotionRow]) -> String {
+pub(crate) fn locomotion_csv(rows: &[LocomotionRow]) -> String {
     let mut s = String::from(
         "cell,agent,model,seeds,final_median,final_max,best_median,best_max,paper_max,env_steps,machine_hours\n",
     );

@@ -22,6 +22,7 @@
 //!   folder, metrics, checkpoints, resume) whose episodes run through
 //!   [`IpcRunner`].
 
+pub mod args;
 pub mod policy;
 pub mod sim;
 pub mod trainer;
@@ -40,7 +41,7 @@ use crate::rollout::SetupError;
 use crate::train::TrainError;
 
 /// How long a process waits for its peers to appear at start-up.
-pub const STARTUP_TIMEOUT: Duration = Duration::from_secs(120);
+pub(crate) const STARTUP_TIMEOUT: Duration = Duration::from_secs(120);
 
 /// Errors of a role process.
 #[derive(Debug, thiserror::Error)]
@@ -79,7 +80,7 @@ impl RoleError {
     /// environment or a peer's declaration is wrong, or the run waited for
     /// simulators in vain (`fgrl launch` then stops the run instead of
     /// restarting the process).
-    pub fn is_fatal(&self) -> bool {
+    pub(crate) fn is_fatal(&self) -> bool {
         if let RoleError::Train(e) = self {
             return e.is_fatal();
         }
@@ -113,7 +114,7 @@ pub(crate) fn protocol(e: String) -> IpcError {
 /// `processes.policy.pin` is in effect ([`ProcessGraph::pins`]): lane `k` on
 /// CPU `k mod cores`, and the simulator of seat `s` on its lane's CPU. A simulator and the thread that computes its
 /// actions then wake each other on one CPU (cheap), not across CPUs.
-pub fn sim_cpu(seat: usize, lanes: usize) -> usize {
+pub(crate) fn sim_cpu(seat: usize, lanes: usize) -> usize {
     lane_cpu(seat % lanes.max(1))
 }
 
@@ -122,7 +123,7 @@ pub(crate) fn lane_cpu(lane: usize) -> usize {
 }
 
 /// Pins the calling thread to `cpu` (best effort: a failure is reported).
-pub fn pin_to_cpu(cpu: usize, who: &str) {
+pub(crate) fn pin_to_cpu(cpu: usize, who: &str) {
     // SAFETY: cpu_set_t is plain data, zeroed is the empty set; CPU_SET and
     // sched_setaffinity get a pointer to it and its size, pid 0 is this thread.
     let rc = unsafe {

@@ -42,7 +42,7 @@ pub struct IpcRunner {
 }
 
 /// How long the trainer waits for the policy to acknowledge a batch before it sends it again.
-pub const ACK_TIMEOUT: Duration = Duration::from_secs(1);
+pub(crate) const ACK_TIMEOUT: Duration = Duration::from_secs(1);
 
 impl IpcRunner {
     /// Joins the run and waits up to `policy_wait` for the policy process to
@@ -122,13 +122,7 @@ impl IpcRunner {
         h.num_sets = batch.param_sets.len() as u32;
         h.episodes_per_set = batch.episodes_per_set as u32;
         if let Some(e) = lead {
-            let fits = phase == Phase::Train
-                && e.phase == BatchPhase::Eval
-                && e.param_sets.len() == 1
-                && e.generation + 1 == batch.generation
-                && e.run_seed == batch.run_seed
-                && e.num_jobs() > 0;
-            if !fits {
+            if !e.can_lead(batch) {
                 return Err(IpcError::Protocol(format!(
                     "an evaluation of generation {} cannot lead the training batch of generation {}",
                     e.generation, batch.generation
@@ -168,7 +162,7 @@ impl IpcRunner {
     /// A batch header of this runner's levels and session, for `phase`
     /// (what a worker host of `fgrl cluster` fills in for a part of a
     /// generation).
-    pub fn batch_header(&self, phase: Phase) -> ParamsHeader {
+    pub(crate) fn batch_header(&self, phase: Phase) -> ParamsHeader {
         self.header(phase)
     }
 
@@ -296,7 +290,7 @@ impl IpcRunner {
     }
 
     /// Tells the policy (and through it every simulator) that the run is over.
-    pub fn shutdown(&mut self) -> Result<(), IpcError> {
+    pub(crate) fn shutdown(&mut self) -> Result<(), IpcError> {
         self.prof.write();
         let h = self.header(Phase::Shutdown);
         self.params_tx.send(0, |_| h)?;
@@ -317,9 +311,8 @@ impl EpisodeRunner for IpcRunner {
         eval: &EpisodeBatch,
         train: &EpisodeBatch,
     ) -> Result<(Vec<EpisodeResult>, Vec<EpisodeResult>), TrainError> {
-        let mut all = self.run_batch(train, Some(eval)).map_err(runner_error)?;
-        let train_results = all.split_off(eval.num_jobs());
-        Ok((all, train_results))
+        let all = self.run_batch(train, Some(eval)).map_err(runner_error)?;
+        Ok(eval.split_led(all))
     }
     fn finish(&mut self) {
         if let Err(e) = self.shutdown() {

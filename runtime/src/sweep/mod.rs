@@ -32,7 +32,7 @@ use fgrl_trainer::checkpoint::write_atomic;
 
 /// Config keys a re-run may change in an existing cell: they bound or
 /// schedule the run but change no figure of the generations already run.
-pub const SCHEDULE_KEYS: &[&str] = &[
+pub(crate) const SCHEDULE_KEYS: &[&str] = &[
     "run.generations",
     "run.max_env_steps",
     "run.stop_when_solved",
@@ -44,11 +44,11 @@ pub const SCHEDULE_KEYS: &[&str] = &[
 /// Files of a sweep folder.
 pub mod sweep_files {
     /// The sweep file as last run.
-    pub const SWEEP: &str = "sweep.toml";
+    pub(crate) const SWEEP: &str = "sweep.toml";
     /// Machine-readable index.
-    pub const INDEX_JSON: &str = "index.json";
+    pub(crate) const INDEX_JSON: &str = "index.json";
     /// The same index as a table.
-    pub const INDEX_CSV: &str = "index.csv";
+    pub(crate) const INDEX_CSV: &str = "index.csv";
 }
 
 /// Errors of a sweep.
@@ -217,7 +217,7 @@ fn csv_field(v: &str) -> String {
 
 /// Differences between two resolved configs as `key: was A, now B`,
 /// leaving out [`SCHEDULE_KEYS`].
-pub fn config_differences(was: &toml::Table, now: &toml::Table) -> Vec<String> {
+pub(crate) fn config_differences(was: &toml::Table, now: &toml::Table) -> Vec<String> {
     let mut out = Vec::new();
     diff_tables("", was, now, &mut out);
     out

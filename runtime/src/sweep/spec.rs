@@ -9,7 +9,8 @@
 //! threads = 1                # run.threads of every cell
 //! parallel = 2               # cells at once (default: cores / threads)
 //! set = { run.generations = 1000, optimizer.sigma0 = 0.05 }   # every cell
-//! reference = "clustering"   # the paper's table `fgrl report` puts beside ours
+//! reference = "clustering"   # the paper's table this sweep reproduces (a label: the
+//!                            # report puts the paper's values by each cell's task)
 //! order = "seed-major"       # run every cell's first seed first (default "grid")
 //!
 //! [axes]                     # the grid: every combination of these values
@@ -219,12 +220,12 @@ fn flat(table: &toml::Table) -> Vec<(String, toml::Value)> {
 }
 
 /// A value as `--set` takes it (TOML text: strings quoted, arrays inline).
-pub fn toml_text(v: &toml::Value) -> String {
+pub(crate) fn toml_text(v: &toml::Value) -> String {
     v.to_string()
 }
 
 /// A value for people: strings without their quotes, the rest as TOML.
-pub fn display_value(v: &toml::Value) -> String {
+pub(crate) fn display_value(v: &toml::Value) -> String {
     match v {
         toml::Value::String(s) => s.clone(),
         other => other.to_string(),

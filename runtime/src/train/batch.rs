@@ -47,6 +47,28 @@ impl EpisodeBatch<'_> {
         self.param_sets.len() * self.episodes_per_set
     }
 
+    /// True when this batch can lead `train` in one batch on the wire (the
+    /// runners' `run_with_eval`): the evaluation of one parameter set, of the
+    /// generation before `train`'s, with its run seed and some episodes.
+    pub fn can_lead(&self, train: &EpisodeBatch) -> bool {
+        train.phase == BatchPhase::Train
+            && self.phase == BatchPhase::Eval
+            && self.param_sets.len() == 1
+            && self.generation + 1 == train.generation
+            && self.run_seed == train.run_seed
+            && self.num_jobs() > 0
+    }
+
+    /// The results of a training batch led by this evaluation, the lead's
+    /// first, split into (evaluation, training).
+    pub fn split_led(
+        &self,
+        mut all: Vec<EpisodeResult>,
+    ) -> (Vec<EpisodeResult>, Vec<EpisodeResult>) {
+        let train = all.split_off(self.num_jobs().min(all.len()));
+        (all, train)
+    }
+
     /// The parameter set and the episode seed of job `j`.
     pub fn job(&self, j: usize) -> (usize, u64) {
         let (set, _, seed) = batch_job(

@@ -59,7 +59,7 @@ impl TrainError {
     /// True when running the same again cannot help: the config, the set-up
     /// or the run folder is wrong, or the episodes or the optimiser produced
     /// a value that a replay would produce again.
-    pub fn is_fatal(&self) -> bool {
+    pub(crate) fn is_fatal(&self) -> bool {
         matches!(
             self,
             TrainError::Setup(_)

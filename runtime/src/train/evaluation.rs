@@ -16,8 +16,8 @@ use fgrl_ipc::seeds::mix_seed;
 
 use super::batch::{run_episodes, thread_pool};
 use super::error::{run_dir_err, TrainError};
-use super::experiment::build_parts;
 use super::folder::{files, load_best, run_folder_config};
+use crate::rollout::build_parts;
 
 /// Summary of an evaluation of one parameter set.
 #[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]

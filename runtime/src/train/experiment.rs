@@ -14,7 +14,7 @@ use fgrl_trainer::{
 
 use crate::config::RunConfig;
 use crate::metrics::{GenerationRecord, MetricsCsv, StageTimes};
-use crate::rollout::{build_hierarchy, EnvPrototype, EpisodeResult, SetupError};
+use crate::rollout::{build_parts, EnvPrototype, EpisodeResult, SetupError};
 
 use super::batch::{
     check_finite, steps_of, train_batch, BatchPhase, EpisodeBatch, EpisodeRunner, PoolRunner,
@@ -84,14 +84,6 @@ fn pool_runner(
         policy.clone(),
         config.reward.clone(),
     )?))
-}
-
-/// Builds the environment prototype and the policy for a config.
-pub fn build_parts(config: &RunConfig) -> Result<(EnvPrototype, Policy), SetupError> {
-    let proto = EnvPrototype::new(&config.env)?;
-    let hierarchy = build_hierarchy(config, &proto)?;
-    let policy = Policy::new(&config.model, proto.spec(), hierarchy)?;
-    Ok((proto, policy))
 }
 
 /// The CMA means a fresh run starts from (what the benches evaluate).
@@ -252,18 +244,18 @@ impl Experiment {
     }
 
     /// Runs the episodes through `runner` instead of the in-process pool.
-    pub fn set_runner(&mut self, runner: Box<dyn EpisodeRunner>) {
+    pub(crate) fn set_runner(&mut self, runner: Box<dyn EpisodeRunner>) {
         self.runner = runner;
     }
 
     /// Tells the runner that the run is over ([`EpisodeRunner::finish`]).
-    pub fn finish_runner(&mut self) {
+    pub(crate) fn finish_runner(&mut self) {
         self.runner.finish();
     }
 
     /// Records that the run stopped in the middle of a generation: the last
     /// checkpoint stays as it is (resume repeats the unfinished generation).
-    pub fn mark_interrupted(&self) -> Result<(), TrainError> {
+    pub(crate) fn mark_interrupted(&self) -> Result<(), TrainError> {
         self.write_status("interrupted")
     }
 
@@ -290,7 +282,7 @@ impl Experiment {
     }
 
     /// True once the run has reached its generation limit or its step budget.
-    pub fn budget_reached(&self) -> bool {
+    pub(crate) fn budget_reached(&self) -> bool {
         self.config
             .run
             .budget_reached(self.trainer.generation(), self.progress.env_steps)
@@ -548,7 +540,7 @@ impl Experiment {
     }
 
     /// Writes the checkpoint of the current state.
-    pub fn save_checkpoint(&self) -> Result<(), TrainError> {
+    pub(crate) fn save_checkpoint(&self) -> Result<(), TrainError> {
         // Only between generations: every told generation has its row.
         debug_assert_eq!(self.recorded, self.trainer.generation());
         let ck = Checkpoint {

@@ -14,7 +14,7 @@ use super::error::{run_dir_err, TrainError};
 /// File names inside a run folder.
 pub mod files {
     /// Resolved config.
-    pub const CONFIG: &str = "config.toml";
+    pub(crate) const CONFIG: &str = "config.toml";
     /// Per-generation metrics.
     pub const METRICS: &str = "metrics.csv";
     /// Latest checkpoint.

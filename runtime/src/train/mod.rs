@@ -21,8 +21,9 @@ pub mod evaluation;
 pub mod experiment;
 pub mod folder;
 
+pub use crate::rollout::build_parts;
 pub use batch::{check_finite, BatchPhase, EpisodeBatch, EpisodeRunner, PoolRunner};
 pub use error::TrainError;
 pub use evaluation::{eval_run, evaluate, summarize, EvalSummary};
-pub use experiment::{build_parts, initial_means, Experiment};
+pub use experiment::{initial_means, Experiment};
 pub use folder::{files, load_best, mark_failed_start, run_folder_config, RunStatus};

@@ -115,7 +115,7 @@ pub(super) fn control_loop(
             ports.join_rx.listener(),
             control_rx.listener(),
         ];
-        woken = match waiter.wait_which(&listeners, LIVENESS_TICK)? {
+        woken = match waiter.wait_which(listeners, LIVENESS_TICK)? {
             0 => u128::MAX, // the tick: look at everything
             w => w,
         };

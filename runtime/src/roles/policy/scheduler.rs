@@ -110,7 +110,7 @@ impl LaneSlots {
     /// Checks an observation batch's reports against the slots' jobs: a report
     /// of a slot without a job (an episode of a dropped batch) becomes idle;
     /// a report whose tag is not its slot's is an error (the link is broken).
-    pub fn screen(&self, reports: &mut [SlotReport]) -> Result<(), String> {
+    pub(crate) fn screen(&self, reports: &mut [SlotReport]) -> Result<(), String> {
         for (k, (rep, slot)) in reports.iter_mut().zip(&self.slots).enumerate() {
             if rep.kind == slot_kind::IDLE {
                 continue;
@@ -155,7 +155,7 @@ struct Work {
 
 /// Sessions an episode job may lose to non-finite values before the policy
 /// stops the run: on that many simulators the task itself produced them.
-pub const NON_FINITE_STRIKES: u8 = 3;
+pub(crate) const NON_FINITE_STRIKES: u8 = 3;
 
 impl Work {
     /// Jobs not handed out yet.
@@ -403,12 +403,12 @@ impl Scheduler {
     }
 
     /// The batch epoch (bumped when a batch is replaced).
-    pub fn epoch(&self) -> u64 {
+    pub(crate) fn epoch(&self) -> u64 {
         self.epoch
     }
 
     /// True once the trainer said the run is over.
-    pub fn is_shutdown(&self) -> bool {
+    pub(crate) fn is_shutdown(&self) -> bool {
         self.shutdown
     }
 
@@ -417,23 +417,32 @@ impl Scheduler {
         self.work.as_ref().map(|w| &w.header)
     }
 
+    /// The batch in hand with its parameter sets, for a lane to keep beside
+    /// the jobs it was handed: its next observation batches are computed
+    /// without asking again ([`Scheduler::batch_done`] checks the batch).
+    pub(crate) fn lane_work(&self) -> Option<(ParamsHeader, Arc<Vec<f32>>)> {
+        self.work
+            .as_ref()
+            .map(|w| (w.header, Arc::clone(&w.params)))
+    }
+
     /// True while link `nonce` exists.
-    pub fn has_link(&self, nonce: u64) -> bool {
+    pub(crate) fn has_link(&self, nonce: u64) -> bool {
         self.links.iter().any(|l| l.info.nonce == nonce)
     }
 
     /// Links, by index (stable until the next join or liveness check).
-    pub fn num_links(&self) -> usize {
+    pub(crate) fn num_links(&self) -> usize {
         self.links.len()
     }
 
     /// Link `i`'s ports and lane.
-    pub fn link_info(&self, i: usize) -> LinkInfo {
+    pub(crate) fn link_info(&self, i: usize) -> LinkInfo {
         self.links[i].info
     }
 
     /// True while the lane of link `nonce` has not opened its ports (nor failed to).
-    pub fn awaiting_open(&self, nonce: u64) -> bool {
+    pub(crate) fn awaiting_open(&self, nonce: u64) -> bool {
         self.links
             .iter()
             .find(|l| l.info.nonce == nonce)
@@ -442,7 +451,7 @@ impl Scheduler {
 
     /// The lane that serves `seat`: launched simulators are spread over the
     /// lanes as the launcher spreads them over the CPUs.
-    pub fn lane_of(&self, seat: u32) -> usize {
+    pub(crate) fn lane_of(&self, seat: u32) -> usize {
         seat as usize % self.rules.lanes.max(1)
     }
 
@@ -551,7 +560,7 @@ impl Scheduler {
 
     /// The lane opened link `nonce`'s ports (`Ok`) or could not (`Err`: the
     /// link is lost). The wait for its first batch starts now.
-    pub fn link_opened(&mut self, nonce: u64, result: Result<(), String>, now: Duration) {
+    pub(crate) fn link_opened(&mut self, nonce: u64, result: Result<(), String>, now: Duration) {
         if let Some(l) = self.link_mut(nonce) {
             l.sent_at = now;
             l.opened = true;
@@ -562,7 +571,7 @@ impl Scheduler {
     }
 
     /// A lane found link `nonce` broken; the next liveness check drops it.
-    pub fn link_lost(&mut self, nonce: u64, reason: String) {
+    pub(crate) fn link_lost(&mut self, nonce: u64, reason: String) {
         if let Some(l) = self.link_mut(nonce) {
             l.lost.get_or_insert(reason);
         }
@@ -570,7 +579,7 @@ impl Scheduler {
 
     /// [`Scheduler::link_lost`] for a non-finite value in the episode of
     /// `job`: the simulator is killed when managed, and the job counts a strike.
-    pub fn link_non_finite(&mut self, nonce: u64, reason: String, job: Option<usize>) {
+    pub(crate) fn link_non_finite(&mut self, nonce: u64, reason: String, job: Option<usize>) {
         if let Some(l) = self.link_mut(nonce) {
             if l.lost.is_none() {
                 l.lost = Some(reason);
@@ -659,7 +668,7 @@ impl Scheduler {
     }
 
     /// The finished batch, if the one in hand is done.
-    pub fn take_finished(&mut self) -> Option<Finished> {
+    pub(crate) fn take_finished(&mut self) -> Option<Finished> {
         if !self.work.as_ref().is_some_and(Work::finished) {
             return None;
         }
@@ -679,7 +688,7 @@ impl Scheduler {
 
     /// True when a liveness tick has passed since the last check (the driver
     /// then lists the run's dead processes for [`Scheduler::liveness`]).
-    pub fn reap_due(&mut self, now: Duration) -> bool {
+    pub(crate) fn reap_due(&mut self, now: Duration) -> bool {
         if now.saturating_sub(self.last_check) >= self.rules.liveness_tick {
             self.last_check = now;
             true
@@ -774,7 +783,7 @@ impl Scheduler {
     /// slots, e.g. an evaluation, still runs on every simulator). Calls
     /// `send` per link served with its nonce, its command header and its
     /// slots' jobs.
-    pub fn commands_for_idle(
+    pub(crate) fn commands_for_idle(
         &mut self,
         lane: usize,
         act_len: usize,
@@ -816,7 +825,7 @@ impl Scheduler {
 
     /// An observation batch of link `nonce` arrived: its action batch is
     /// answered.
-    pub fn obs_arrived(&mut self, nonce: u64) -> Arrival {
+    pub(crate) fn obs_arrived(&mut self, nonce: u64) -> Arrival {
         let Some(link) = self.links.iter_mut().find(|l| l.info.nonce == nonce) else {
             return Arrival::Gone;
         };
@@ -837,11 +846,14 @@ impl Scheduler {
     /// Link `nonce`'s actions for batch `header` (of `epoch`) are computed;
     /// `nexts` says what each slot's episode did. Records finished episodes,
     /// hands out the next jobs (in slot order) and writes each slot's
-    /// command into `cmds`; `slots` (the lane's) follow.
+    /// command into `cmds`; `slots` (the lane's) follow. A lane computing
+    /// with the batch it kept ([`Scheduler::lane_work`]) need not report the
+    /// arrival first: if that batch was replaced meanwhile, every slot is
+    /// left idle and the link free for the new one.
     // The lane's buffers are passed in, not owned, so that the hot path
     // allocates nothing; bundling them in a struct would only rename them.
     #[allow(clippy::too_many_arguments)]
-    pub fn batch_done(
+    pub(crate) fn batch_done(
         &mut self,
         nonce: u64,
         header: &ParamsHeader,
@@ -894,8 +906,10 @@ impl Scheduler {
             link.jobs[k] = slot.job;
             cmds[k] = cmd;
         }
+        // The link is free again unless it goes on: a lane that kept the
+        // batch reports its arrivals only here (one lock per batch).
+        link.busy = continuing;
         if continuing {
-            link.busy = true;
             link.sent_at = now;
         }
         StepDone {
@@ -906,18 +920,18 @@ impl Scheduler {
 }
 
 #[cfg(test)]
-mod tests {
+pub(super) mod tests {
     use super::*;
     use fgrl_ipc::protocol::{flags, MAX_SLOTS, PROTOCOL_VERSION};
     use fgrl_sim::{ActionSpace, AgentGraph};
 
     const TICK: Duration = Duration::from_millis(250);
 
-    fn ms(n: u64) -> Duration {
+    pub(in crate::roles::policy) fn ms(n: u64) -> Duration {
         Duration::from_millis(n)
     }
 
-    fn spec() -> EnvSpec {
+    pub(in crate::roles::policy) fn spec() -> EnvSpec {
         EnvSpec {
             name: "chain".into(),
             graph: AgentGraph {
@@ -933,7 +947,7 @@ mod tests {
         }
     }
 
-    fn rules(lanes: usize) -> RunRules {
+    pub(in crate::roles::policy) fn rules(lanes: usize) -> RunRules {
         RunRules {
             run_id: "t".into(),
             simulators: 4,
@@ -949,7 +963,11 @@ mod tests {
     }
 
     /// A join request of a launched simulator for `seat` with `slots` slots.
-    fn request(seat: u32, slots: u32, nonce: u64) -> (JoinRequest, Vec<u32>) {
+    pub(in crate::roles::policy) fn request(
+        seat: u32,
+        slots: u32,
+        nonce: u64,
+    ) -> (JoinRequest, Vec<u32>) {
         let mut req = JoinRequest {
             flags: join_flags::MANAGED,
             nonce,
@@ -962,7 +980,12 @@ mod tests {
         (req, edges)
     }
 
-    fn header(session: u64, generation: u64, sets: u32, episodes: u32) -> ParamsHeader {
+    pub(in crate::roles::policy) fn header(
+        session: u64,
+        generation: u64,
+        sets: u32,
+        episodes: u32,
+    ) -> ParamsHeader {
         let mut h = ParamsHeader {
             phase: Phase::Train as u32,
             generation,
@@ -977,18 +1000,23 @@ mod tests {
         h
     }
 
-    fn payload(h: &ParamsHeader) -> Vec<f32> {
+    pub(in crate::roles::policy) fn payload(h: &ParamsHeader) -> Vec<f32> {
         vec![0.5; h.payload_sets() * h.set_len()]
     }
 
     /// A lane's side of a link in the tests.
-    struct FakeLane {
-        nonce: u64,
-        slots: LaneSlots,
+    pub(in crate::roles::policy) struct FakeLane {
+        pub(in crate::roles::policy) nonce: u64,
+        pub(in crate::roles::policy) slots: LaneSlots,
     }
 
     /// Joins `seat`, opens it and delivers its first batch: a ready link.
-    fn ready_link(s: &mut Scheduler, seat: u32, slots: usize, now: Duration) -> FakeLane {
+    pub(in crate::roles::policy) fn ready_link(
+        s: &mut Scheduler,
+        seat: u32,
+        slots: usize,
+        now: Duration,
+    ) -> FakeLane {
         let nonce = 100 + seat as u64;
         let (req, edges) = request(seat, slots as u32, nonce);
         let Join::Accepted { link, .. } = s.join(&req, &edges, 555 + seat as u64, now) else {
@@ -1005,7 +1033,12 @@ mod tests {
     }
 
     /// Lane `lane` hands out jobs; each link's slots take theirs.
-    fn hand_out(s: &mut Scheduler, lane: usize, lanes: &mut [&mut FakeLane], now: Duration) {
+    pub(in crate::roles::policy) fn hand_out(
+        s: &mut Scheduler,
+        lane: usize,
+        lanes: &mut [&mut FakeLane],
+        now: Duration,
+    ) {
         let mut sent = Vec::new();
         s.commands_for_idle(lane, 1, now, |nonce, h, jobs| {
             sent.push((nonce, h, jobs.to_vec()))
@@ -1033,26 +1066,76 @@ mod tests {
         let Arrival::Work { header, .. } = s.obs_arrived(l.nonce) else {
             panic!("no work")
         };
+        finish_kept(s, l, &header, now)
+    }
+
+    /// [`finish_all`] by a lane that kept batch `header`: no arrival first.
+    fn finish_kept(
+        s: &mut Scheduler,
+        l: &mut FakeLane,
+        header: &ParamsHeader,
+        now: Duration,
+    ) -> StepDone {
         let nexts: Vec<SlotNext> = l
             .slots
             .slots
             .iter()
-            .map(|sl| match sl.job {
-                Some(j) => finished(sl.tag, j as f64),
-                None => SlotNext::Idle,
+            .map(|sl| {
+                sl.job
+                    .map_or(SlotNext::Idle, |j| finished(sl.tag, j as f64))
             })
             .collect();
         let mut cmds = vec![SlotCommand::default(); l.slots.slots.len()];
         let epoch = l.slots.epoch;
         s.batch_done(
             l.nonce,
-            &header,
+            header,
             epoch,
             &nexts,
             &mut l.slots.slots,
             &mut cmds,
             now,
         )
+    }
+
+    #[test]
+    fn a_lane_that_kept_the_batch_reports_only_batch_done() {
+        let mut s = Scheduler::new(rules(1), ms(0));
+        let mut a = ready_link(&mut s, 0, 2, ms(0));
+        let h = header(9, 0, 2, 1);
+        s.params(&h, &payload(&h)).unwrap();
+        hand_out(&mut s, 0, &mut [&mut a], ms(1));
+        let (kept, _) = s.lane_work().unwrap();
+        assert!(kept.same_batch(&h));
+        let done = finish_kept(&mut s, &mut a, &kept, ms(2));
+        assert_eq!((done.continuing, done.done), (false, true));
+        let f = s.take_finished().unwrap();
+        let order: Vec<f64> = f.results.iter().map(|r| r.returns[0]).collect();
+        assert_eq!(order, [0.0, 1.0]);
+        // The link is free: the next generation's jobs go to it.
+        let h1 = header(9, 1, 2, 1);
+        s.params(&h1, &payload(&h1)).unwrap();
+        hand_out(&mut s, 0, &mut [&mut a], ms(3));
+        assert_eq!(jobs(&a), [Some(0), Some(1)]);
+    }
+
+    #[test]
+    fn a_kept_batch_replaced_meanwhile_leaves_the_link_idle_and_free() {
+        let mut s = Scheduler::new(rules(1), ms(0));
+        let mut a = ready_link(&mut s, 0, 2, ms(0));
+        let h = header(9, 0, 4, 1);
+        s.params(&h, &payload(&h)).unwrap();
+        hand_out(&mut s, 0, &mut [&mut a], ms(1));
+        let (kept, _) = s.lane_work().unwrap();
+        // A restarted trainer's batch replaces it before the lane syncs.
+        let h2 = header(10, 0, 2, 1);
+        s.params(&h2, &payload(&h2)).unwrap();
+        let done = finish_kept(&mut s, &mut a, &kept, ms(2));
+        assert_eq!((done.continuing, done.done), (false, false));
+        assert_eq!(jobs(&a), [None, None]);
+        a.slots.follow(s.epoch());
+        hand_out(&mut s, 0, &mut [&mut a], ms(3));
+        assert_eq!(jobs(&a), [Some(0), Some(1)]);
     }
 
     fn jobs(l: &FakeLane) -> Vec<Option<usize>> {
