@@ -1,7 +1,11 @@
 #!/usr/bin/env bash
 # Rewrites the committed study summaries in results/ from the sweep folders
-# under runs/sweeps/ (which are not committed): `fgrl report SWEEP --out
-# results/STUDY/report` for every study whose sweep folder exists here.
+# under runs/sweeps/ (which are not committed) and the runs kept by earlier
+# sessions: `fgrl report results/STUDY/report/runs SWEEP --out
+# results/STUDY/report --keep-runs` for every study whose sweep folder exists
+# here. A run in both is taken where it went furthest, so the seeds of
+# several sessions (machines that do not outlive a session) join one table;
+# report/runs holds each run's config.toml, metrics.csv and run.json only.
 # The READMEs in results/ are written by hand from these tables.
 #
 #   scripts/results.sh            # all studies found
@@ -31,7 +35,10 @@ for name in "${names[@]}"; do
         echo "results: $sweep not here, $out left as it is"
         continue
     fi
+    sources=()
+    [ -f "$out/report/runs/index.json" ] && sources+=("$out/report/runs")
+    sources+=("$sweep")
     mkdir -p "$out"
-    "$fgrl" report "$sweep" --out "$out/report" | tail -n 1
-    cp "$sweep/index.csv" "$out/index.csv"
+    "$fgrl" report "${sources[@]}" --out "$out/report" --keep-runs | tail -n 1
+    cp "$out/report/runs/index.csv" "$out/index.csv"
 done

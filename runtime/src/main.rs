@@ -97,13 +97,21 @@ enum Command {
         only: Vec<String>,
     },
     /// Write DIR/report/: learning curves (SVG, PNG), the paper-style table
-    /// (markdown, CSV) and index.html, for a run folder or a sweep folder.
+    /// (markdown, CSV) and index.html, for a run folder or a sweep folder;
+    /// several folders (the sessions of one sweep, with --out) make one
+    /// report, a run of one name taken where it went furthest.
     Report {
-        /// Run folder or sweep folder.
-        dir: PathBuf,
+        /// Run folders or sweep folders (several need --out).
+        #[arg(required = true, num_args = 1..)]
+        dirs: Vec<PathBuf>,
         /// Where to write the report (default: DIR/report).
         #[arg(long)]
         out: Option<PathBuf>,
+        /// Also copy each run's config.toml, metrics.csv and run.json into
+        /// OUT/runs with a sweep index: a folder fgrl report reads, small
+        /// enough to commit, so later sessions' seeds join the same table.
+        #[arg(long)]
+        keep_runs: bool,
     },
     /// Turn a MuJoCo trajectory (`fgrl eval RUN --trajectory FILE`) into a
     /// self-contained HTML page to watch and a filmstrip PNG.
@@ -336,7 +344,11 @@ fn run_command(command: Command) -> Result<()> {
             quiet,
             only,
         } => sweep_cmd(&sweep, out, parallel, dry_run, quiet, &only),
-        Command::Report { dir, out } => report_cmd(&dir, out.as_deref()),
+        Command::Report {
+            dirs,
+            out,
+            keep_runs,
+        } => report_cmd(&dirs, out.as_deref(), keep_runs),
         #[cfg(feature = "mujoco")]
         Command::Render {
             trajectory,
@@ -411,10 +423,14 @@ fn run_command(command: Command) -> Result<()> {
     }
 }
 
-fn report_cmd(dir: &Path, out: Option<&Path>) -> Result<()> {
-    let out = match out {
-        Some(o) => fgrl_runtime::report::report_to(dir, o)?,
-        None => fgrl_runtime::report::report(dir)?,
+fn report_cmd(dirs: &[PathBuf], out: Option<&Path>, keep_runs: bool) -> Result<()> {
+    let out = match (out, dirs) {
+        (Some(o), _) => fgrl_runtime::report::report_all_to(dirs, o, keep_runs)?,
+        (None, [dir]) => fgrl_runtime::report::report_all_to(dirs, &dir.join("report"), keep_runs)?,
+        (None, _) => anyhow::bail!(
+            "fgrl report: a report of {} folders needs --out (where to write it)",
+            dirs.len()
+        ),
     };
     print!("{}", out.table_markdown);
     println!(

@@ -306,3 +306,123 @@ fn a_sweep_of_agents_with_different_depths_is_reported() {
     let svg = std::fs::read_to_string(out.dir.join("return_vs_steps.svg")).unwrap();
     assert!(!svg.is_empty());
 }
+
+/// A sweep folder of FGNN at (4, 10) holding `seeds` (seed, generations),
+/// NMI 0.01 g (seed 1) or 0.02 g (others), seed 1 succeeding throughout.
+fn session(dir: &Path, seeds: &[(u64, usize)], overrides: &[&str]) {
+    let base = workspace().join("configs/clustering/fgnn.toml");
+    let mut cells = Vec::new();
+    for &(seed, gens) in seeds {
+        let mut sets = vec!["env.beta=4".to_string(), format!("run.seed={seed}")];
+        sets.extend(overrides.iter().map(|s| s.to_string()));
+        let cfg = RunConfig::load(&base, &sets).unwrap();
+        let slope = if seed == 1 { 0.01 } else { 0.02 };
+        let nmi: Vec<f64> = (0..gens).map(|g| slope * g as f64).collect();
+        let success = vec![if seed == 1 { 1.0 } else { 0.0 }; gens];
+        let name = format!("fgnn-beta4-s{seed}");
+        run_folder(
+            &dir.join(&name),
+            &cfg,
+            &metrics(3, &nmi, &success, &vec![0.0; gens], 1000),
+        );
+        cells.push(CellEntry {
+            name: name.clone(),
+            group: "fgnn-beta4".into(),
+            dir: name,
+            variant: Some("fgnn".into()),
+            values: vec![("env.beta".into(), "4".into())],
+            seed,
+            status: CellStatus::Running,
+            generations_done: gens as u64,
+            env_steps_done: 1000 * gens as u64,
+            seconds: 1.0,
+            error: None,
+        });
+    }
+    let index = SweepIndex {
+        name: "fixture".into(),
+        reference: None,
+        axes: vec!["env.beta".into()],
+        cells,
+    };
+    std::fs::write(dir.join("index.json"), serde_json::to_vec(&index).unwrap()).unwrap();
+}
+
+fn table_rows(csv: &Path) -> Vec<std::collections::BTreeMap<String, String>> {
+    let text = std::fs::read_to_string(csv).unwrap();
+    let mut lines = text.lines();
+    let head: Vec<String> = lines.next().unwrap().split(',').map(String::from).collect();
+    lines
+        .map(|l| {
+            head.iter()
+                .cloned()
+                .zip(l.split(',').map(String::from))
+                .collect()
+        })
+        .collect()
+}
+
+#[test]
+fn sessions_of_one_sweep_make_one_table_and_kept_runs_remake_it() {
+    use fgrl_runtime::report::{report_all_to, ReportError};
+    let tmp = tempfile::tempdir().unwrap();
+    let (a, b) = (tmp.path().join("a"), tmp.path().join("b"));
+    // Session a ran seed 1 to 30 generations; session b ran seed 1 again
+    // only to 10 and seed 2 to 20.
+    session(&a, &[(1, 30)], &[]);
+    session(&b, &[(1, 10), (2, 20)], &[]);
+    let out = tmp.path().join("out");
+    report_all_to(&[a.clone(), b.clone()], &out, true).unwrap();
+    let rows = table_rows(&out.join("table.csv"));
+    assert_eq!(rows.len(), 1, "{rows:?}");
+    let r = &rows[0];
+    assert_eq!(r["seeds"], "2");
+    assert_eq!(r["solved"], "1");
+    // Seed 1 from session a (30 generations, not b's 10).
+    assert_eq!(r["generations"], "30", "{r:?}");
+    // Median of 0.01 g and 0.02 g up to g = 19, then seed 1 alone: its
+    // largest value is at g = 29 (0.29), above 0.015 * 19.
+    let max: f64 = r["nmi_max"].parse().unwrap();
+    assert!((max - 0.29).abs() < 1e-9, "{r:?}");
+
+    // The kept runs are a folder fgrl report reads, with the same table,
+    // the running cells marked stopped.
+    let kept = out.join("runs");
+    let index = SweepIndex::load(&kept).unwrap();
+    let names: Vec<_> = index.cells.iter().map(|c| c.name.as_str()).collect();
+    assert_eq!(names, ["fgnn-beta4-s1", "fgnn-beta4-s2"]);
+    assert_eq!(index.cells[0].generations_done, 30);
+    assert!(index
+        .cells
+        .iter()
+        .all(|c| c.status == CellStatus::Interrupted));
+    for f in ["config.toml", "metrics.csv"] {
+        assert_eq!(
+            std::fs::read(kept.join("fgnn-beta4-s1").join(f)).unwrap(),
+            std::fs::read(a.join("fgnn-beta4-s1").join(f)).unwrap()
+        );
+    }
+    let again = tmp.path().join("again");
+    report_all_to(std::slice::from_ref(&kept), &again, false).unwrap();
+    assert_eq!(
+        std::fs::read(again.join("table.csv")).unwrap(),
+        std::fs::read(out.join("table.csv")).unwrap()
+    );
+    // A report merged with its own kept runs, written over them, keeps them.
+    report_all_to(&[kept.clone(), b.clone()], &out, true).unwrap();
+    assert_eq!(SweepIndex::load(&kept).unwrap().cells.len(), 2);
+    assert_eq!(table_rows(&out.join("table.csv"))[0]["generations"], "30");
+
+    // A run of the same name with another model is not the same cell.
+    let c = tmp.path().join("c");
+    session(&c, &[(2, 20)], &["optimizer.sigma0=0.5"]);
+    let err = report_all_to(&[a, b.clone(), c.clone()], &tmp.path().join("x"), false).unwrap_err();
+    assert!(matches!(err, ReportError::Mismatch { .. }), "{err}");
+    let msg = err.to_string();
+    assert!(
+        msg.contains(&b.join("fgnn-beta4-s2").display().to_string())
+            && msg.contains(&c.join("fgnn-beta4-s2").display().to_string())
+            && msg.contains("optimizer"),
+        "{msg}"
+    );
+}

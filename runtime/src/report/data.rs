@@ -6,7 +6,7 @@ use std::path::{Path, PathBuf};
 
 use crate::config::{EnvConfig, RunConfig};
 use crate::metrics::{solved, MetricsTable, SOLVED_WINDOW};
-use crate::sweep::SweepIndex;
+use crate::sweep::{CellEntry, SweepIndex};
 use crate::train::{files, RunStatus};
 
 use super::ReportError;
@@ -43,6 +43,11 @@ pub(crate) struct RunData {
     pub metrics: MetricsTable,
     /// `run.json`'s status (`running`, `finished`, `interrupted`), if any.
     pub status: Option<String>,
+    /// The folder it was read from.
+    pub dir: PathBuf,
+    /// Its entry in the sweep index it was read through (`None` for a lone
+    /// run folder).
+    pub cell: Option<CellEntry>,
 }
 
 impl RunData {
@@ -68,6 +73,8 @@ impl RunData {
             status: status.map(|s| s.status),
             config,
             metrics,
+            dir: dir.to_path_buf(),
+            cell: None,
         })
     }
 
@@ -180,8 +187,9 @@ pub(crate) struct Group {
 pub(crate) struct Study {
     /// Title (the sweep's or the run's name).
     pub title: String,
-    /// The folder reported on.
-    pub dir: PathBuf,
+    /// The folders reported on (several when reports of one sweep's
+    /// sessions are merged, [`Study::load_all`]).
+    pub sources: Vec<PathBuf>,
     /// Groups, in sweep order.
     pub groups: Vec<Group>,
 }
@@ -198,7 +206,8 @@ impl Study {
                 if !run_dir.join(files::METRICS).exists() {
                     continue;
                 }
-                let run = RunData::load(&run_dir, Some(&c.group))?;
+                let mut run = RunData::load(&run_dir, Some(&c.group))?;
+                run.cell = Some(c.clone());
                 if run.metrics.rows.is_empty() {
                     continue;
                 }
@@ -215,7 +224,7 @@ impl Study {
             }
             Ok(Study {
                 title: index.name,
-                dir: dir.to_path_buf(),
+                sources: vec![dir.to_path_buf()],
                 groups,
             })
         } else {
@@ -225,13 +234,69 @@ impl Study {
             }
             Ok(Study {
                 title: run.name.clone(),
-                dir: dir.to_path_buf(),
+                sources: vec![dir.to_path_buf()],
                 groups: vec![Group {
                     name: run.name.clone(),
                     runs: vec![run],
                 }],
             })
         }
+    }
+
+    /// Reads several sweep or run folders as one study: the sessions of one
+    /// sweep (a machine that does not outlive a session keeps only what a
+    /// session committed, `fgrl report --keep-runs`), or several sweeps.
+    /// Groups keep the order they are first seen in; a run found in several
+    /// folders under one name is taken once, from the folder where it went
+    /// furthest (the most generations). Runs of one name whose configs
+    /// differ beyond `[run]` are refused.
+    pub fn load_all(dirs: &[PathBuf]) -> Result<Self, ReportError> {
+        let (first, rest) = dirs
+            .split_first()
+            .ok_or_else(|| ReportError::Empty("no folder".into()))?;
+        let mut study = Study::load(first)?;
+        for dir in rest {
+            study.absorb(Study::load(dir)?)?;
+        }
+        Ok(study)
+    }
+
+    fn absorb(&mut self, other: Study) -> Result<(), ReportError> {
+        if !self.title.split(" + ").any(|t| t == other.title) {
+            self.title = format!("{} + {}", self.title, other.title);
+        }
+        self.sources.extend(other.sources);
+        for run in other.groups.into_iter().flat_map(|g| g.runs) {
+            let known = self
+                .groups
+                .iter_mut()
+                .flat_map(|g| g.runs.iter_mut())
+                .find(|r| r.name == run.name);
+            match known {
+                Some(mine) => {
+                    let differ = config_differences(&mine.config, &run.config);
+                    if !differ.is_empty() {
+                        return Err(ReportError::Mismatch {
+                            first: mine.dir.display().to_string(),
+                            second: run.dir.display().to_string(),
+                            sections: differ.join(", "),
+                        });
+                    }
+                    if run.metrics.rows.len() > mine.metrics.rows.len() {
+                        let group = std::mem::take(&mut mine.group);
+                        *mine = RunData { group, ..run };
+                    }
+                }
+                None => match self.groups.iter_mut().find(|g| g.name == run.group) {
+                    Some(g) => g.runs.push(run),
+                    None => self.groups.push(Group {
+                        name: run.group.clone(),
+                        runs: vec![run],
+                    }),
+                },
+            }
+        }
+        Ok(())
     }
 
     /// True when every run is a clustering run.
@@ -241,6 +306,33 @@ impl Study {
             .flat_map(|g| &g.runs)
             .all(|r| matches!(r.task(), Task::Clustering { .. }))
     }
+}
+
+/// The sections in which two runs' configs differ, `[run]` (budgets,
+/// threads) and the process tables aside: two runs of one cell may have
+/// run with other budgets or on other machines, never with another model,
+/// environment, reward or optimiser.
+fn config_differences(a: &RunConfig, b: &RunConfig) -> Vec<&'static str> {
+    let mut d = Vec::new();
+    if a.run.seed != b.run.seed {
+        d.push("run.seed");
+    }
+    if a.env != b.env {
+        d.push("env");
+    }
+    if a.hierarchy != b.hierarchy {
+        d.push("hierarchy");
+    }
+    if a.model != b.model {
+        d.push("model");
+    }
+    if a.reward != b.reward {
+        d.push("reward");
+    }
+    if a.optimizer != b.optimizer {
+        d.push("optimizer");
+    }
+    d
 }
 
 /// Median, minimum and maximum across seeds at each point of a curve.

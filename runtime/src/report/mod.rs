@@ -2,11 +2,14 @@
 //! (markdown and CSV, the paper's values beside ours) and a static
 //! `index.html` showing all of it, for a run folder or a sweep folder.
 //!
-//! Reads only the folder (config.toml, metrics.csv, run.json, the sweep
+//! Reads only the folders (config.toml, metrics.csv, run.json, the sweep
 //! index) and the paper's figures compiled into the binary; writes only
-//! `DIR/report/`.
+//! the report's folder (`DIR/report/` or `--out`). Several folders make one
+//! report ([`Study::load_all`]); `--keep-runs` keeps the data behind it
+//! ([`keep`]).
 
 pub mod data;
+pub mod keep;
 pub mod plot;
 pub mod table;
 
@@ -33,6 +36,16 @@ pub enum ReportError {
     /// The sweep index is unreadable.
     #[error(transparent)]
     Sweep(#[from] crate::sweep::SweepError),
+    /// Two folders hold a run of one name with other settings.
+    #[error("{first} and {second} are runs of one name with different {sections}: they are not the same cell, so one report cannot hold both")]
+    Mismatch {
+        /// The run read first.
+        first: String,
+        /// The other.
+        second: String,
+        /// The config sections that differ.
+        sections: String,
+    },
     /// Writing a report file failed.
     #[error("cannot write {path}: {message}")]
     Write {
@@ -300,7 +313,14 @@ img {{ max-width: 100%; border: 1px solid #ddd; margin: 8px 0; }}
 <h2>Table</h2>
 "#,
         title = html_escape(&study.title),
-        dir = html_escape(&study.dir.display().to_string()),
+        dir = html_escape(
+            &study
+                .sources
+                .iter()
+                .map(|d| d.display().to_string())
+                .collect::<Vec<_>>()
+                .join(", ")
+        ),
         n = study.groups.iter().map(|g| g.runs.len()).sum::<usize>(),
         g = study.groups.len(),
         version = env!("CARGO_PKG_VERSION"),
@@ -332,7 +352,18 @@ pub fn report(dir: &Path) -> Result<ReportOutput, ReportError> {
 
 /// Writes the report of `dir` into `out` (a results folder, say).
 pub fn report_to(dir: &Path, out: &Path) -> Result<ReportOutput, ReportError> {
-    let study = Study::load(dir)?;
+    report_all_to(&[dir.to_path_buf()], out, false)
+}
+
+/// Writes one report of the runs of `dirs` (run or sweep folders, merged by
+/// [`Study::load_all`]) into `out`; with `keep_runs`, also the data behind
+/// it into `out/runs` ([`keep::keep_runs`]).
+pub fn report_all_to(
+    dirs: &[PathBuf],
+    out: &Path,
+    keep_runs: bool,
+) -> Result<ReportOutput, ReportError> {
+    let study = Study::load_all(dirs)?;
     let out = out.to_path_buf();
     std::fs::create_dir_all(&out).map_err(|e| ReportError::Write {
         path: out.display().to_string(),
@@ -404,6 +435,9 @@ pub fn report_to(dir: &Path, out: &Path) -> Result<ReportOutput, ReportError> {
         &html_table(&run_header, &run_cells),
     );
     files.push(write(&out.join("index.html"), &page)?);
+    if keep_runs {
+        files.push(keep::keep_runs(&study, &out)?);
+    }
     Ok(ReportOutput {
         dir: out,
         files,

@@ -173,7 +173,8 @@ impl SweepIndex {
         serde_json::from_slice(&bytes).map_err(|e| io_err(&path, format!("malformed ({e})")))
     }
 
-    fn write(&self, dir: &Path) -> Result<(), SweepError> {
+    /// Writes `index.json` and `index.csv` into `dir` (atomically each).
+    pub(crate) fn write(&self, dir: &Path) -> Result<(), SweepError> {
         let path = dir.join(sweep_files::INDEX_JSON);
         let json = serde_json::to_vec_pretty(self).expect("the index serialises");
         write_atomic(&path, &json).map_err(|e| io_err(&path, e))?;
