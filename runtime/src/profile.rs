@@ -216,11 +216,116 @@ pub(crate) fn chrome_trace(profiles: &[ProcessProfile]) -> Value {
     json!({"traceEvents": ev, "displayTimeUnit": "ms"})
 }
 
+/// One worker host of an `fgrl cluster` run, summed over the batches of
+/// the trainer's `profile/cluster.jsonl`.
+#[derive(Clone, Debug, Default, PartialEq)]
+pub(crate) struct HostProgress {
+    /// The host's id (hex) as the trainer knows it.
+    pub id: String,
+    /// Its `--name`.
+    pub name: String,
+    /// Its slots when last seen.
+    pub slots: u64,
+    /// Batches it was admitted for.
+    pub batches: u64,
+    /// Parts it finished.
+    pub parts: u64,
+    /// Of those, parts whose candidates it rebuilt from the recipe.
+    pub recipe_parts: u64,
+    /// Bytes sent to it.
+    pub bytes_to_host: u64,
+    /// Bytes it sent the trainer.
+    pub bytes_to_trainer: u64,
+    /// The last generation it was admitted for, and that batch's phase.
+    pub last_seen: (u64, String),
+}
+
+/// Per-host progress from the trainer's `cluster.jsonl` lines (one per
+/// batch: generation, phase, and per admitted host its counters for that
+/// batch), hosts in the order they first appear; malformed lines are
+/// skipped (a trainer killed mid-write leaves half a line).
+pub(crate) fn host_progress(jsonl: &str) -> Vec<HostProgress> {
+    let mut hosts: Vec<HostProgress> = Vec::new();
+    for line in jsonl.lines() {
+        let Ok(v) = serde_json::from_str::<Value>(line) else {
+            continue;
+        };
+        let generation = v["generation"].as_u64().unwrap_or(0);
+        let phase = v["phase"].as_str().unwrap_or("?").to_string();
+        for h in v["hosts"].as_array().into_iter().flatten() {
+            let id = h["host"].as_str().unwrap_or("?").to_string();
+            let i = match hosts.iter().position(|p| p.id == id) {
+                Some(i) => i,
+                None => {
+                    hosts.push(HostProgress {
+                        id,
+                        ..HostProgress::default()
+                    });
+                    hosts.len() - 1
+                }
+            };
+            let p = &mut hosts[i];
+            let n = |k: &str| h[k].as_u64().unwrap_or(0);
+            p.name = h["name"].as_str().unwrap_or("?").to_string();
+            p.slots = n("slots");
+            p.batches += 1;
+            p.parts += n("parts");
+            p.recipe_parts += n("recipe_parts");
+            p.bytes_to_host += n("bytes_to_host");
+            p.bytes_to_trainer += n("bytes_to_trainer");
+            p.last_seen = (generation, phase.clone());
+        }
+    }
+    hosts
+}
+
+/// The hosts table `fgrl profile` adds for an `fgrl cluster` run.
+pub(crate) fn hosts_table(hosts: &[HostProgress]) -> String {
+    let total: u64 = hosts.iter().map(|h| h.parts).sum::<u64>().max(1);
+    let mut s = format!(
+        "\n{:<16} {:<12} {:>5} {:>7} {:>7} {:>6} {:>7} {:>12} {:>12} {:>10}\n",
+        "host",
+        "name",
+        "slots",
+        "batches",
+        "parts",
+        "share",
+        "recipe",
+        "KB to host",
+        "KB back",
+        "last seen"
+    );
+    for h in hosts {
+        s.push_str(&format!(
+            "{:<16} {:<12} {:>5} {:>7} {:>7} {:>5.1}% {:>7} {:>12.1} {:>12.1} {:>10}\n",
+            h.id,
+            h.name,
+            h.slots,
+            h.batches,
+            h.parts,
+            100.0 * h.parts as f64 / total as f64,
+            h.recipe_parts,
+            h.bytes_to_host as f64 / 1e3,
+            h.bytes_to_trainer as f64 / 1e3,
+            format!("{} {}", h.last_seen.1, h.last_seen.0)
+        ));
+    }
+    s
+}
+
 /// `fgrl profile RUN_DIR`: the table, and the trace written to `trace`
 /// (default `RUN_DIR/profile/trace.json`); returns the table and the trace path.
+/// For an `fgrl cluster` run the table ends with one row per worker host
+/// ([`host_progress`]).
 pub fn profile_cmd(run_dir: &Path, trace: Option<&Path>) -> anyhow::Result<(String, PathBuf)> {
     let profiles = load_dir(run_dir)?;
-    let table = report(&profiles);
+    let mut table = report(&profiles);
+    let traffic = run_dir
+        .join(DIR)
+        .join(crate::cluster::trainer::TRAFFIC_FILE);
+    if let Ok(text) = std::fs::read_to_string(&traffic) {
+        table += &hosts_table(&host_progress(&text));
+    }
     let path = trace.map_or_else(
         || {
             if run_dir.join(DIR).is_dir() {
@@ -252,6 +357,33 @@ pub(crate) fn record_cost_ns(n: u64) -> f64 {
 
 #[cfg(test)]
 mod tests {
+    #[test]
+    fn host_progress_sums_each_hosts_batches() {
+        let jsonl = concat!(
+            r#"{"generation":0,"phase":"train","seconds":1.0,"hosts":[{"host":"00000000000000aa","name":"a","slots":8,"parts":3,"recipe_parts":1,"bytes_to_host":1000,"bytes_to_trainer":200}]}"#,
+            "\n",
+            r#"{"generation":0,"phase":"eval","seconds":0.5,"hosts":[{"host":"00000000000000aa","name":"a","slots":8,"parts":1,"recipe_parts":0,"bytes_to_host":100,"bytes_to_trainer":50},{"host":"00000000000000bb","name":"b","slots":4,"parts":2,"recipe_parts":2,"bytes_to_host":900,"bytes_to_trainer":70}]}"#,
+            "\n",
+            r#"{"generation":1,"phase":"train","seconds":1.0,"hosts":[{"host":"00000000000000bb","name":"b","slots":4,"parts":2,"recipe_parts":1,"bytes_to_host":800,"bytes_to_trainer":"#,
+        );
+        let hosts = host_progress(jsonl);
+        assert_eq!(hosts.len(), 2, "{hosts:?}");
+        let (a, b) = (&hosts[0], &hosts[1]);
+        assert_eq!((a.name.as_str(), a.slots, a.batches), ("a", 8, 2));
+        assert_eq!((a.parts, a.recipe_parts), (4, 1));
+        assert_eq!((a.bytes_to_host, a.bytes_to_trainer), (1100, 250));
+        assert_eq!(a.last_seen, (0, "eval".to_string()));
+        // The half-written last line is skipped.
+        assert_eq!((b.batches, b.parts, b.bytes_to_host), (1, 2, 900));
+        let table = hosts_table(&hosts);
+        let row_a = table
+            .lines()
+            .find(|l| l.starts_with("00000000000000aa"))
+            .unwrap();
+        assert!(row_a.contains(" 66.7% "), "{table}");
+        assert!(row_a.ends_with("eval 0"), "{table}");
+    }
+
     use super::*;
 
     #[test]
