@@ -285,6 +285,27 @@ fn two_hosts_train_clustering_like_train() {
             .sum();
         assert!(recipe > 0, "generation {g}: no part by recipe: {batches:?}");
     }
+    // fgrl profile shows each host's progress: its parts over the run.
+    let o = Command::new(FGRL)
+        .arg("profile")
+        .arg(d("cluster"))
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let table = String::from_utf8_lossy(&o.stdout);
+    for name in ["a", "b"] {
+        let parts: u64 = batches
+            .iter()
+            .filter(|b| b.name == name)
+            .map(|b| b.parts)
+            .sum();
+        let row: Vec<&str> = table
+            .lines()
+            .map(|l| l.split_whitespace().collect::<Vec<_>>())
+            .find(|w| w.get(1) == Some(&name))
+            .unwrap_or_else(|| panic!("no row for host {name} in\n{table}"));
+        assert_eq!(row[4], parts.to_string(), "host {name}'s parts in\n{table}");
+    }
     for h in ["host-a", "host-b"] {
         let id = std::fs::read_to_string(d(h).join("local-run-id")).unwrap();
         support::assert_no_leftovers(id.trim());
@@ -352,6 +373,162 @@ fn a_wrong_token_is_refused_and_named() {
         !d("host").join("local-run-id").exists(),
         "the host started nothing"
     );
+}
+
+/// PEM files of a test CA, the trainer's certificate for `localhost` and a
+/// host's certificate, all signed by the CA: (ca, trainer cert, trainer key,
+/// host cert, host key).
+fn tls_files(dir: &Path) -> [PathBuf; 5] {
+    use rcgen::{
+        BasicConstraints, CertificateParams, DnType, ExtendedKeyUsagePurpose, IsCa, KeyPair,
+        KeyUsagePurpose,
+    };
+    let ca_key = KeyPair::generate().unwrap();
+    let mut ca = CertificateParams::new(Vec::<String>::new()).unwrap();
+    ca.is_ca = IsCa::Ca(BasicConstraints::Unconstrained);
+    ca.key_usages = vec![KeyUsagePurpose::KeyCertSign, KeyUsagePurpose::CrlSign];
+    ca.distinguished_name
+        .push(DnType::CommonName, "fgrl test CA");
+    let ca_cert = ca.self_signed(&ca_key).unwrap();
+    let leaf = |name: &str, usage: ExtendedKeyUsagePurpose| {
+        let key = KeyPair::generate().unwrap();
+        let mut p = CertificateParams::new(vec![name.to_string()]).unwrap();
+        p.distinguished_name.push(DnType::CommonName, name);
+        p.extended_key_usages = vec![usage];
+        let cert = p.signed_by(&key, &ca_cert, &ca_key).unwrap();
+        (cert.pem(), key.serialize_pem())
+    };
+    let (trainer_cert, trainer_key) = leaf("localhost", ExtendedKeyUsagePurpose::ServerAuth);
+    let (host_cert, host_key) = leaf("fgrl-host", ExtendedKeyUsagePurpose::ClientAuth);
+    let files = [
+        ("ca.pem", ca_cert.pem()),
+        ("trainer.pem", trainer_cert),
+        ("trainer-key.pem", trainer_key),
+        ("host.pem", host_cert),
+        ("host-key.pem", host_key),
+    ];
+    files.map(|(name, text)| {
+        let p = dir.join(name);
+        std::fs::write(&p, text).unwrap();
+        p
+    })
+}
+
+fn toml_path(p: &Path) -> String {
+    format!("\"{}\"", p.display())
+}
+
+/// A host connecting over TLS with the `[cluster]` table `table`.
+fn tls_host(port: u16, name: &str, dir: &Path, table: &str, wait: u32) -> Child {
+    let cfg = dir.with_extension("toml");
+    std::fs::write(&cfg, format!("[cluster]\n{table}")).unwrap();
+    let mut c = Command::new(FGRL);
+    c.arg("host")
+        .arg("--connect")
+        .arg(format!("tls/localhost:{port}"))
+        .arg("--cluster-config")
+        .arg(&cfg)
+        .arg("--token")
+        .arg(TOKEN)
+        .args(["--sims", "1", "--slots", "3"])
+        .args(["--set", "processes.policy.threads=1"])
+        .arg("--name")
+        .arg(name)
+        .arg("--dir")
+        .arg(dir)
+        .arg("--wait")
+        .arg(wait.to_string());
+    spawn_group(c)
+}
+
+#[test]
+fn hosts_train_over_mutual_tls_and_a_host_without_a_certificate_is_not_let_in() {
+    let tmp = tempfile::tempdir().unwrap();
+    let d = |n: &str| tmp.path().join(n);
+    let [ca, cert, key, host_cert, host_key] = tls_files(tmp.path());
+    let cfg = config("clustering/fgnn.toml");
+    let sets = clustering(13, 3, 8);
+    train(&cfg, &sets, &d("train"));
+    let port = free_port();
+    let mut s = sets.clone();
+    s.extend([
+        format!("cluster.listen=\"tls/localhost:{port}\""),
+        format!("cluster.token=\"{TOKEN}\""),
+        format!("cluster.tls_root_ca={}", toml_path(&ca)),
+        format!("cluster.tls_cert={}", toml_path(&cert)),
+        format!("cluster.tls_key={}", toml_path(&key)),
+        "cluster.tls_mutual=true".into(),
+    ]);
+    let mut c = Command::new(FGRL);
+    c.arg("cluster")
+        .arg(&cfg)
+        .arg("--quiet")
+        .arg("--out")
+        .arg(d("cluster"));
+    let t = spawn_group(with_sets(c, &s));
+    // A host that trusts the CA but has no certificate of its own: the
+    // trainer's TLS refuses the link, so no answer comes within its wait.
+    let stranger = tls_host(
+        port,
+        "stranger",
+        &d("host-stranger"),
+        &format!("tls_root_ca = {}\n", toml_path(&ca)),
+        8,
+    );
+    let mutual = format!(
+        "tls_root_ca = {}\ntls_cert = {}\ntls_key = {}\ntls_mutual = true\n",
+        toml_path(&ca),
+        toml_path(&host_cert),
+        toml_path(&host_key)
+    );
+    let a = tls_host(port, "a", &d("host-a"), &mutual, 60);
+    ok(finish(t, 240, "trainer"), "trainer");
+    ok(finish(a, 60, "host a"), "host a");
+    let o = finish(stranger, 60, "host stranger");
+    assert!(!o.status.success(), "a host without a certificate got in");
+    assert_eq!(
+        figures(&d("cluster")),
+        figures(&d("train")),
+        "TLS run and train differ"
+    );
+    let batches = host_batches(&d("cluster"));
+    assert!(
+        batches.iter().all(|b| b.name == "a") && batches.iter().any(|b| b.parts > 0),
+        "{batches:?}"
+    );
+}
+
+#[test]
+fn tls_settings_that_cannot_work_are_named() {
+    let tmp = tempfile::tempdir().unwrap();
+    let cfg = config("clustering/fgnn.toml");
+    let run = |extra: &[String]| {
+        let mut s = clustering(1, 1, 4);
+        s.extend(extra.iter().cloned());
+        let mut c = Command::new(FGRL);
+        c.arg("cluster")
+            .arg(&cfg)
+            .arg("--quiet")
+            .arg("--out")
+            .arg(tmp.path().join("x"));
+        let o = with_sets(c, &s).stdin(Stdio::null()).output().unwrap();
+        assert!(!o.status.success(), "{extra:?} was accepted");
+        String::from_utf8_lossy(&o.stderr).into_owned()
+    };
+    let port = free_port();
+    let err = run(&[format!("cluster.listen=\"tls/localhost:{port}\"")]);
+    assert!(err.contains("tls_cert") && err.contains("listen"), "{err}");
+    let err = run(&[
+        format!("cluster.listen=\"tls/localhost:{port}\""),
+        "cluster.tls_cert=\"/nonexistent/trainer.pem\"".into(),
+        "cluster.tls_key=\"/nonexistent/trainer-key.pem\"".into(),
+    ]);
+    assert!(
+        err.contains("tls_cert") && err.contains("/nonexistent/trainer.pem"),
+        "{err}"
+    );
+    let err = run(&["cluster.tls_mutual=true".into()]);
+    assert!(err.contains("tls_mutual") && err.contains("tls/"), "{err}");
 }
 
 #[test]

@@ -145,8 +145,44 @@ fn stop_flag() -> Result<Arc<AtomicBool>> {
     Ok(stop)
 }
 
+/// Opens the trainer's session and hands the experiment its cluster
+/// runner; returns the run's stop flag.
+fn start_runner(exp: &mut Experiment, cc: ClusterConfig, run_id: &str) -> Result<Arc<AtomicBool>> {
+    let token = run_token(&cc, exp.run_dir())?;
+    let stop = stop_flag()?;
+    // The hosts get the config without the token (they presented it).
+    let mut for_hosts = exp.config().clone();
+    if let Some(t) = for_hosts.cluster.as_mut() {
+        t.remove("token");
+    }
+    let runner = ClusterRunner::start(
+        &cc,
+        run_id,
+        token,
+        for_hosts.to_toml(),
+        exp.policy().num_levels(),
+        Some(exp.run_dir().join(fgrl_ipc::profiler::DIR)),
+        exp.config().run.checkpoint_every,
+        stop.clone(),
+    )?;
+    exp.set_runner(Box::new(runner));
+    Ok(stop)
+}
+
 /// `fgrl cluster`.
 pub fn cluster_cmd(a: ClusterArgs) -> Result<i32> {
+    // The `[cluster]` table with `--listen` applied, checked before the
+    // run folder is made.
+    let cluster_config = |cfg: &RunConfig| -> Result<ClusterConfig> {
+        let mut cc = ClusterConfig::from_run(cfg)?;
+        if let Some(l) = &a.listen {
+            cc.listen = l.clone();
+        }
+        cc.check_tls(true)?;
+        Ok(cc)
+    };
+    // A run folder this call made, removed again when the trainer cannot start.
+    let mut made = None;
     let (mut exp, run_id) = match &a.resume {
         Some(dir) => {
             let exp = Experiment::resume(dir, a.generations)?;
@@ -161,40 +197,34 @@ pub fn cluster_cmd(a: ClusterArgs) -> Result<i32> {
             }
             let path = a.config.as_ref().expect("clap: config or resume");
             let cfg = RunConfig::load(path, &set)?;
+            cluster_config(&cfg)?;
             let id = a.run_id.clone().unwrap_or_else(|| default_run_id(&cfg));
             fgrl_ipc::check_run_id(&id)?;
             let dir = a
                 .out
                 .clone()
                 .unwrap_or_else(|| crate::run_folder::default_dir(&cfg));
+            if !dir.exists() {
+                made = Some(dir.clone());
+            }
             let exp = Experiment::create(cfg, &dir)?;
             std::fs::write(dir.join(RUN_ID_FILE), format!("{id}\n"))?;
             (exp, id)
         }
     };
-    let mut cc = ClusterConfig::from_run(exp.config())?;
-    if let Some(l) = &a.listen {
-        cc.listen = l.clone();
-    }
-    let token = run_token(&cc, exp.run_dir())?;
-    let stop = stop_flag()?;
-    // The hosts get the config without the token (they presented it).
-    let mut for_hosts = exp.config().clone();
-    if let Some(t) = for_hosts.cluster.as_mut() {
-        t.remove("token");
-    }
-    let runner = ClusterRunner::start(
-        &cc,
-        &run_id,
-        token,
-        for_hosts.to_toml(),
-        exp.policy().num_levels(),
-        Some(exp.run_dir().join(fgrl_ipc::profiler::DIR)),
-        exp.config().run.checkpoint_every,
-        stop.clone(),
-    )?;
-    exp.set_runner(Box::new(runner));
+    let cc = cluster_config(exp.config())?;
+    let started = start_runner(&mut exp, cc, &run_id);
+    let stop = match started {
+        Ok(stop) => stop,
+        Err(e) => {
+            if let Some(dir) = made {
+                let _ = std::fs::remove_dir_all(dir);
+            }
+            return Err(e);
+        }
+    };
     let target = exp.config().run.generation_limit();
+
     let quiet = a.quiet;
     let result = exp.run(&stop, |r| {
         if !quiet {

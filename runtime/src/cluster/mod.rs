@@ -33,6 +33,8 @@ pub mod net;
 pub mod trainer;
 pub mod wire;
 
+use std::path::Path;
+
 use serde::{Deserialize, Serialize};
 
 use crate::config::RunConfig;
@@ -73,6 +75,11 @@ pub struct ClusterConfig {
     /// TLS: this side's private key (PEM).
     #[serde(default)]
     pub tls_key: Option<String>,
+    /// Mutual TLS: the trainer admits only hosts whose certificate
+    /// `tls_root_ca` signed, and a host presents `tls_cert` (both sides set
+    /// it).
+    #[serde(default)]
+    pub tls_mutual: bool,
 }
 
 /// How a host gets a generation's candidates (`[cluster] send`).
@@ -106,6 +113,7 @@ impl Default for ClusterConfig {
             tls_root_ca: None,
             tls_cert: None,
             tls_key: None,
+            tls_mutual: false,
         }
     }
 }
@@ -127,6 +135,60 @@ impl ClusterConfig {
             )));
         }
         Ok(c)
+    }
+
+    /// The TLS settings one side needs, checked before zenoh reads them:
+    /// a `tls/` endpoint of the trainer needs its certificate and key, mutual
+    /// TLS needs the CA on the trainer and a certificate on a host, and
+    /// every named file must exist. `endpoint` is `listen` or `connect`.
+    pub(crate) fn check_tls(&self, trainer: bool) -> Result<(), ClusterError> {
+        let (key, endpoint) = if trainer {
+            ("listen", &self.listen)
+        } else {
+            ("connect", &self.connect)
+        };
+        let tls = endpoint.starts_with("tls/");
+        let missing = |what: &str, why: &str| {
+            Err(ClusterError::Config(format!(
+                "[cluster] {what} is needed {why}"
+            )))
+        };
+        if trainer && tls && (self.tls_cert.is_none() || self.tls_key.is_none()) {
+            return missing(
+                "tls_cert (and tls_key)",
+                &format!("to listen on {key} = \"{endpoint}\""),
+            );
+        }
+        if self.tls_mutual {
+            if !tls {
+                return Err(ClusterError::Config(format!(
+                    "[cluster] tls_mutual = true needs a tls/ endpoint, not {key} = \"{endpoint}\""
+                )));
+            }
+            if trainer && self.tls_root_ca.is_none() {
+                return missing(
+                    "tls_root_ca",
+                    "with tls_mutual (the CA of the hosts' certificates)",
+                );
+            }
+            if !trainer && (self.tls_cert.is_none() || self.tls_key.is_none()) {
+                return missing("tls_cert (and tls_key)", "on a host with tls_mutual");
+            }
+        }
+        for (name, file) in [
+            ("tls_root_ca", &self.tls_root_ca),
+            ("tls_cert", &self.tls_cert),
+            ("tls_key", &self.tls_key),
+        ] {
+            if let Some(f) = file {
+                if !Path::new(f).is_file() {
+                    return Err(ClusterError::Config(format!(
+                        "[cluster] {name} = \"{f}\": the file does not exist"
+                    )));
+                }
+            }
+        }
+        Ok(())
     }
 }
 

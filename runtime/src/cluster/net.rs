@@ -34,11 +34,15 @@ fn base(cfg: &ClusterConfig) -> Result<Config, ClusterError> {
             &quoted(ca),
         )?;
     }
+    if cfg.tls_mutual {
+        set(&mut c, "transport/link/tls/enable_mtls", "true")?;
+    }
     Ok(c)
 }
 
 /// The trainer's session, listening on `cfg.listen` only.
 pub fn trainer_session(cfg: &ClusterConfig) -> Result<Session, ClusterError> {
+    cfg.check_tls(true)?;
     let mut c = base(cfg)?;
     set(
         &mut c,
@@ -66,6 +70,7 @@ pub fn trainer_session(cfg: &ClusterConfig) -> Result<Session, ClusterError> {
 /// A host's session, connecting to `cfg.connect` (retried in the
 /// background, so a trainer that starts later, or again, is reached).
 pub(crate) fn host_session(cfg: &ClusterConfig) -> Result<Session, ClusterError> {
+    cfg.check_tls(false)?;
     let mut c = base(cfg)?;
     set(&mut c, "listen/endpoints", "[]")?;
     set(
@@ -85,7 +90,7 @@ pub(crate) fn host_session(cfg: &ClusterConfig) -> Result<Session, ClusterError>
         "{period_init_ms: 200, period_max_ms: 2000, period_increase_factor: 2}",
     )?;
     if let (Some(cert), Some(key)) = (&cfg.tls_cert, &cfg.tls_key) {
-        // Mutual TLS when the host has a certificate of its own.
+        // Presented to a trainer that asks for it (`tls_mutual`).
         set(
             &mut c,
             "transport/link/tls/connect_certificate",
