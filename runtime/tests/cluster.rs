@@ -3,8 +3,10 @@
 //! the trainer only through zenoh on 127.0.0.1 (a free port per test, so
 //! the tests run side by side). The figures are those of in-process
 //! `fgrl train` with the same seed, whoever ran which episode: with two
-//! hosts, with one killed mid-run, with one joining late, and with the
-//! trainer killed and resumed. A host with a wrong token is refused.
+//! hosts, with one killed mid-run, with one silent past the timeout and
+//! then back (a partition), with one joining late, with the trainer killed
+//! and resumed, and over mutual TLS. A host with a wrong token, or without
+//! a certificate under mutual TLS, is refused.
 
 mod support;
 
@@ -568,6 +570,60 @@ fn a_host_killed_mid_run_leaves_the_figures_unchanged() {
             .iter()
             .any(|b| b.generation == last && b.name == "a"),
         "{batches:?}"
+    );
+}
+
+fn signal_group(c: &Child, signal: libc::c_int) {
+    // SAFETY: killpg takes plain integers; the group is the child's own.
+    unsafe {
+        libc::killpg(c.id() as libc::pid_t, signal);
+    }
+}
+
+/// A partition, as the trainer sees one: host a (worker, policy,
+/// simulator) stopped with SIGSTOP past `host_timeout` (5 s), so it goes
+/// silent with parts in hand, then continued. The trainer loses it, runs its
+/// parts on b, ignores what a sends late for batches that moved on, and
+/// takes a back once it answers again; the figures are those of `fgrl train`.
+#[test]
+fn a_host_silent_past_the_timeout_is_lost_then_taken_back_with_the_figures_unchanged() {
+    let tmp = tempfile::tempdir().unwrap();
+    let d = |n: &str| tmp.path().join(n);
+    let (t, port) = reference_and_trainer(17, 80, 16, tmp.path());
+    let a = host(port, TOKEN, "a", &d("host-a"));
+    let b = host(port, TOKEN, "b", &d("host-b"));
+    wait_rows(&d("cluster"), 3, 240);
+    signal_group(&a, libc::SIGSTOP);
+    std::thread::sleep(Duration::from_secs(9));
+    let stopped_until = figures(&d("cluster")).len() as u64;
+    signal_group(&a, libc::SIGCONT);
+    // Host a is admitted to a batch again, well before the run ends.
+    let t0 = Instant::now();
+    loop {
+        let back = host_batches(&d("cluster"))
+            .iter()
+            .any(|x| x.name == "a" && x.generation > stopped_until && x.parts > 0);
+        if back {
+            break;
+        }
+        if t0.elapsed() > Duration::from_secs(120) {
+            kill_group(&a);
+            kill_group(&b);
+            kill_group(&t);
+            panic!("host a was not taken back within 120 s of answering again");
+        }
+        std::thread::sleep(Duration::from_millis(200));
+    }
+    let o = finish(t, 400, "trainer");
+    let err = String::from_utf8_lossy(&o.stderr).to_string();
+    ok(o, "trainer");
+    ok(finish(a, 60, "host a"), "host a");
+    ok(finish(b, 60, "host b"), "host b");
+    assert!(err.contains("lost host a "), "{err}");
+    assert_eq!(
+        figures(&d("cluster")),
+        figures(&d("train")),
+        "cluster and train differ"
     );
 }
 
