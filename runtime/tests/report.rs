@@ -66,6 +66,25 @@ fn svg_texts(svg: &str) -> Vec<String> {
         .collect()
 }
 
+/// The index entry of FGNN at β = 4, seed `seed`, `gens` generations of
+/// 1,000 steps.
+fn fgnn_beta4_cell(seed: u64, gens: usize, status: CellStatus, seconds: f64) -> CellEntry {
+    let name = format!("fgnn-beta4-s{seed}");
+    CellEntry {
+        name: name.clone(),
+        group: "fgnn-beta4".into(),
+        dir: name,
+        variant: Some("fgnn".into()),
+        values: vec![("env.beta".into(), "4".into())],
+        seed,
+        status,
+        generations_done: gens as u64,
+        env_steps_done: 1000 * gens as u64,
+        seconds,
+        error: None,
+    }
+}
+
 fn run_folder(dir: &Path, config: &RunConfig, metrics_text: &str) {
     std::fs::create_dir_all(dir).unwrap();
     std::fs::write(dir.join("config.toml"), config.to_toml()).unwrap();
@@ -96,19 +115,7 @@ fn a_sweep_report_has_the_known_table_and_labelled_figures() {
             &cfg,
             &metrics(3, &nmi, &success, &vec![0.0; gens], 1000),
         );
-        cells.push(CellEntry {
-            name: name.clone(),
-            group: "fgnn-beta4".into(),
-            dir: name,
-            variant: Some("fgnn".into()),
-            values: vec![("env.beta".into(), "4".into())],
-            seed,
-            status: CellStatus::Finished,
-            generations_done: gens as u64,
-            env_steps_done: 1000 * gens as u64,
-            seconds: 12.5,
-            error: None,
-        });
+        cells.push(fgnn_beta4_cell(seed, gens, CellStatus::Finished, 12.5));
     }
     // One DS seed at (2, 10) that ran 10 generations.
     let cfg = RunConfig::load(&base, &["model.kind=ds".into()]).unwrap();
@@ -325,19 +332,7 @@ fn session(dir: &Path, seeds: &[(u64, usize)], overrides: &[&str]) {
             &cfg,
             &metrics(3, &nmi, &success, &vec![0.0; gens], 1000),
         );
-        cells.push(CellEntry {
-            name: name.clone(),
-            group: "fgnn-beta4".into(),
-            dir: name,
-            variant: Some("fgnn".into()),
-            values: vec![("env.beta".into(), "4".into())],
-            seed,
-            status: CellStatus::Running,
-            generations_done: gens as u64,
-            env_steps_done: 1000 * gens as u64,
-            seconds: 1.0,
-            error: None,
-        });
+        cells.push(fgnn_beta4_cell(seed, gens, CellStatus::Running, 1.0));
     }
     let index = SweepIndex {
         name: "fixture".into(),
