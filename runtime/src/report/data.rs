@@ -100,6 +100,14 @@ impl RunData {
         self.metrics.column(name).unwrap_or_default()
     }
 
+    /// Environment steps of the whole run so far (0 before its first row).
+    pub(crate) fn env_steps_done(&self) -> f64 {
+        self.column("total_env_steps")
+            .last()
+            .copied()
+            .unwrap_or(0.0)
+    }
+
     /// The top level's evaluation return per generation.
     pub(crate) fn top_return(&self) -> Vec<f64> {
         let top = self.metrics.levels().saturating_sub(1);

@@ -81,7 +81,7 @@ fn mkdir(dir: &Path) -> Result<(), ReportError> {
 /// folder gets one made from its files.
 fn entry_of(run: &RunData) -> CellEntry {
     let rows = run.metrics.rows.len() as u64;
-    let steps = run.column("total_env_steps").last().copied().unwrap_or(0.0) as u64;
+    let steps = run.env_steps_done() as u64;
     let seconds = run.column("wall_seconds").iter().sum();
     let mut cell = run.cell.clone().unwrap_or_else(|| CellEntry {
         name: run.name.clone(),

@@ -418,10 +418,7 @@ pub fn report_all_to(
                 r.seed.to_string(),
                 r.status.clone().unwrap_or_else(|| "?".into()),
                 r.metrics.rows.len().to_string(),
-                format!(
-                    "{:.0}",
-                    r.column("total_env_steps").last().copied().unwrap_or(0.0)
-                ),
+                format!("{:.0}", r.env_steps_done()),
                 format!("{:.3}", r.top_return().last().copied().unwrap_or(f64::NAN)),
                 format!("{:.2}", r.machine_seconds() / 3600.0),
             ]

@@ -126,11 +126,7 @@ fn common(group: &Group) -> (usize, f64, f64) {
         .map(|r| r.metrics.rows.len())
         .max()
         .unwrap_or(0);
-    let steps: Vec<f64> = group
-        .runs
-        .iter()
-        .map(|r| r.column("total_env_steps").last().copied().unwrap_or(0.0))
-        .collect();
+    let steps: Vec<f64> = group.runs.iter().map(|r| r.env_steps_done()).collect();
     let hours = group.runs.iter().map(RunData::machine_seconds).sum::<f64>() / 3600.0;
     (generations, median(&steps), hours)
 }
