@@ -246,34 +246,27 @@ pub(crate) struct HostProgress {
 /// skipped (a trainer killed mid-write leaves half a line).
 pub(crate) fn host_progress(jsonl: &str) -> Vec<HostProgress> {
     let mut hosts: Vec<HostProgress> = Vec::new();
-    for line in jsonl.lines() {
-        let Ok(v) = serde_json::from_str::<Value>(line) else {
-            continue;
-        };
-        let generation = v["generation"].as_u64().unwrap_or(0);
-        let phase = v["phase"].as_str().unwrap_or("?").to_string();
-        for h in v["hosts"].as_array().into_iter().flatten() {
-            let id = h["host"].as_str().unwrap_or("?").to_string();
-            let i = match hosts.iter().position(|p| p.id == id) {
+    for batch in crate::cluster::traffic::parse(jsonl) {
+        for h in batch.hosts {
+            let i = match hosts.iter().position(|p| p.id == h.host) {
                 Some(i) => i,
                 None => {
                     hosts.push(HostProgress {
-                        id,
+                        id: h.host.clone(),
                         ..HostProgress::default()
                     });
                     hosts.len() - 1
                 }
             };
             let p = &mut hosts[i];
-            let n = |k: &str| h[k].as_u64().unwrap_or(0);
-            p.name = h["name"].as_str().unwrap_or("?").to_string();
-            p.slots = n("slots");
+            p.name = h.name;
+            p.slots = h.slots;
             p.batches += 1;
-            p.parts += n("parts");
-            p.recipe_parts += n("recipe_parts");
-            p.bytes_to_host += n("bytes_to_host");
-            p.bytes_to_trainer += n("bytes_to_trainer");
-            p.last_seen = (generation, phase.clone());
+            p.parts += h.parts;
+            p.recipe_parts += h.recipe_parts;
+            p.bytes_to_host += h.bytes_to_host;
+            p.bytes_to_trainer += h.bytes_to_trainer;
+            p.last_seen = (batch.generation, batch.phase.clone());
         }
     }
     hosts
@@ -322,7 +315,7 @@ pub fn profile_cmd(run_dir: &Path, trace: Option<&Path>) -> anyhow::Result<(Stri
     let mut table = report(&profiles);
     let traffic = run_dir
         .join(DIR)
-        .join(crate::cluster::trainer::TRAFFIC_FILE);
+        .join(crate::cluster::traffic::TRAFFIC_FILE);
     if let Ok(text) = std::fs::read_to_string(&traffic) {
         table += &hosts_table(&host_progress(&text));
     }

@@ -10,13 +10,13 @@
 
 mod support;
 
-use std::io::Read;
 use std::os::unix::process::CommandExt;
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Output, Stdio};
 use std::sync::atomic::{AtomicU16, Ordering};
 use std::time::{Duration, Instant};
 
+use fgrl_runtime::cluster::traffic;
 use fgrl_runtime::metrics::without_timing;
 
 const FGRL: &str = env!("CARGO_BIN_EXE_fgrl");
@@ -80,13 +80,43 @@ fn train(cfg: &Path, sets: &[String], out: &Path) {
 }
 
 /// Its own process group: the test can kill it with everything it started.
-fn spawn_group(mut c: Command) -> Child {
-    c.process_group(0)
+/// A child in a process group of its own, its stderr going to a file: a
+/// pipe nobody reads while the child runs would stop it once full, and the
+/// file can be shown while it still runs (a test that gives up on it).
+struct Proc {
+    child: Child,
+    stderr: PathBuf,
+}
+
+impl Proc {
+    /// What it wrote to stderr so far.
+    fn stderr(&self) -> String {
+        std::fs::read_to_string(&self.stderr).unwrap_or_default()
+    }
+
+    /// Has it ended?
+    fn ended(&mut self) -> bool {
+        self.child.try_wait().unwrap().is_some()
+    }
+}
+
+/// Spawns `c` as [`Proc`], its stderr into `stderr`.
+fn spawn_group(mut c: Command, stderr: PathBuf) -> Proc {
+    let file = std::fs::File::create(&stderr).unwrap();
+    let child = c
+        .process_group(0)
         .stdin(Stdio::null())
         .stdout(Stdio::null())
-        .stderr(Stdio::piped())
+        .stderr(file)
         .spawn()
-        .unwrap()
+        .unwrap();
+    Proc { child, stderr }
+}
+
+/// `dir`'s stderr file, beside it.
+fn stderr_file(dir: &Path, what: &str) -> PathBuf {
+    let name = dir.file_name().unwrap().to_string_lossy();
+    dir.with_file_name(format!("{name}.{what}.stderr"))
 }
 
 /// A clustering FGNN run (`seed`, `generations`, `population`) trained in
@@ -98,7 +128,7 @@ fn reference_and_trainer(
     generations: u64,
     population: usize,
     dir: &Path,
-) -> (Child, u16) {
+) -> (Proc, u16) {
     let cfg = config("clustering/fgnn.toml");
     let sets = clustering(seed, generations, population);
     train(&cfg, &sets, &dir.join("train"));
@@ -106,7 +136,7 @@ fn reference_and_trainer(
     (trainer(&cfg, &sets, port, &dir.join("cluster")), port)
 }
 
-fn trainer(cfg: &Path, sets: &[String], port: u16, out: &Path) -> Child {
+fn trainer(cfg: &Path, sets: &[String], port: u16, out: &Path) -> Proc {
     let mut c = Command::new(FGRL);
     c.arg("cluster")
         .arg(cfg)
@@ -117,10 +147,10 @@ fn trainer(cfg: &Path, sets: &[String], port: u16, out: &Path) -> Child {
     s.push(format!("cluster.listen=\"{}\"", endpoint(port)));
     s.push(format!("cluster.token=\"{TOKEN}\""));
     s.push("cluster.host_timeout=5".into());
-    spawn_group(with_sets(c, &s))
+    spawn_group(with_sets(c, &s), stderr_file(out, "trainer"))
 }
 
-fn resume_trainer(port: u16, out: &Path) -> Child {
+fn resume_trainer(port: u16, out: &Path) -> Proc {
     let mut c = Command::new(FGRL);
     c.arg("cluster")
         .arg("--resume")
@@ -128,10 +158,10 @@ fn resume_trainer(port: u16, out: &Path) -> Child {
         .arg("--quiet")
         .arg("--listen")
         .arg(endpoint(port));
-    spawn_group(c)
+    spawn_group(c, stderr_file(out, "resumed"))
 }
 
-fn host(port: u16, token: &str, name: &str, dir: &Path) -> Child {
+fn host(port: u16, token: &str, name: &str, dir: &Path) -> Proc {
     let mut c = Command::new(FGRL);
     c.arg("host")
         .arg("--connect")
@@ -150,7 +180,7 @@ fn host(port: u16, token: &str, name: &str, dir: &Path) -> Child {
         .arg(dir)
         .arg("--wait")
         .arg("60");
-    spawn_group(c)
+    spawn_group(c, stderr_file(dir, "host"))
 }
 
 fn ok(o: Output, what: &str) {
@@ -163,27 +193,41 @@ fn ok(o: Output, what: &str) {
 }
 
 /// Waits for `c` at most `secs`; its output (killed, group and all, when it overran).
-fn finish(mut c: Child, secs: u64, what: &str) -> Output {
+fn finish(mut c: Proc, secs: u64, what: &str) -> Output {
     let t0 = Instant::now();
-    while c.try_wait().unwrap().is_none() {
+    while !c.ended() {
         if t0.elapsed() > Duration::from_secs(secs) {
             kill_group(&c);
-            let o = c.wait_with_output().unwrap();
-            panic!(
-                "{what} did not end within {secs} s\n{}",
-                String::from_utf8_lossy(&o.stderr)
-            );
+            c.child.wait().unwrap();
+            panic!("{what} did not end within {secs} s\n{}", c.stderr());
         }
         std::thread::sleep(Duration::from_millis(50));
     }
-    c.wait_with_output().unwrap()
+    Output {
+        status: c.child.wait().unwrap(),
+        stdout: Vec::new(),
+        stderr: c.stderr().into_bytes(),
+    }
 }
 
-fn kill_group(c: &Child) {
+fn kill_group(c: &Proc) {
     // SAFETY: killpg takes plain integers; the group is the child's own
     // (spawned with process_group(0)), so nothing else is signalled.
     unsafe {
-        libc::killpg(c.id() as libc::pid_t, libc::SIGKILL);
+        libc::killpg(c.child.id() as libc::pid_t, libc::SIGKILL);
+    }
+}
+
+/// Waits until no process of group `pgid` is left (at most `secs`).
+fn wait_group_gone(pgid: u32, secs: u64) {
+    let t0 = Instant::now();
+    // SAFETY: killpg with signal 0 only asks whether the group has members.
+    while unsafe { libc::killpg(pgid as libc::pid_t, 0) } == 0 {
+        assert!(
+            t0.elapsed() < Duration::from_secs(secs),
+            "process group {pgid} still there {secs} s after SIGKILL"
+        );
+        std::thread::sleep(Duration::from_millis(50));
     }
 }
 
@@ -215,18 +259,19 @@ struct HostBatch {
     recipe_parts: u64,
 }
 
+/// The run's batches, host by host (none yet: empty).
 fn host_batches(run: &Path) -> Vec<HostBatch> {
-    let text = std::fs::read_to_string(run.join("profile/cluster.jsonl")).unwrap();
+    let text = std::fs::read_to_string(run.join("profile").join(traffic::TRAFFIC_FILE))
+        .unwrap_or_default();
     let mut out = Vec::new();
-    for line in text.lines() {
-        let v: serde_json::Value = serde_json::from_str(line).unwrap();
-        for h in v["hosts"].as_array().unwrap() {
+    for b in traffic::parse(&text) {
+        for h in &b.hosts {
             out.push(HostBatch {
-                generation: v["generation"].as_u64().unwrap(),
-                train: v["phase"] == "train",
-                name: h["name"].as_str().unwrap().to_string(),
-                parts: h["parts"].as_u64().unwrap(),
-                recipe_parts: h["recipe_parts"].as_u64().unwrap(),
+                generation: b.generation,
+                train: b.is_train(),
+                name: h.name.clone(),
+                parts: h.parts,
+                recipe_parts: h.recipe_parts,
             });
         }
     }
@@ -249,12 +294,6 @@ fn clean_killed_host(dir: &Path) {
     fgrl_ipc::cleanup_dead_nodes(id).unwrap();
     fgrl_ipc::remove_run_files(id, Duration::ZERO).unwrap();
     support::assert_no_leftovers(id);
-}
-
-fn stderr_of(c: &mut Child) -> String {
-    let mut s = String::new();
-    c.stderr.take().unwrap().read_to_string(&mut s).ok();
-    s
 }
 
 #[test]
@@ -361,8 +400,8 @@ fn a_wrong_token_is_refused_and_named() {
         "host",
     );
     kill_group(&t);
-    t.wait().unwrap();
-    let trainer_err = stderr_of(&mut t);
+    t.child.wait().unwrap();
+    let trainer_err = t.stderr();
     let err = String::from_utf8_lossy(&o.stderr);
     assert!(!o.status.success(), "a wrong token was admitted");
     assert!(err.contains("refused") && err.contains("token"), "{err}");
@@ -421,7 +460,7 @@ fn toml_path(p: &Path) -> String {
 }
 
 /// A host connecting over TLS with the `[cluster]` table `table`.
-fn tls_host(port: u16, name: &str, dir: &Path, table: &str, wait: u32) -> Child {
+fn tls_host(port: u16, name: &str, dir: &Path, table: &str, wait: u32) -> Proc {
     let cfg = dir.with_extension("toml");
     std::fs::write(&cfg, format!("[cluster]\n{table}")).unwrap();
     let mut c = Command::new(FGRL);
@@ -440,7 +479,7 @@ fn tls_host(port: u16, name: &str, dir: &Path, table: &str, wait: u32) -> Child 
         .arg(dir)
         .arg("--wait")
         .arg(wait.to_string());
-    spawn_group(c)
+    spawn_group(c, stderr_file(dir, "host"))
 }
 
 #[test]
@@ -467,7 +506,7 @@ fn hosts_train_over_mutual_tls_and_a_host_without_a_certificate_is_not_let_in() 
         .arg("--quiet")
         .arg("--out")
         .arg(d("cluster"));
-    let t = spawn_group(with_sets(c, &s));
+    let t = spawn_group(with_sets(c, &s), stderr_file(&d("cluster"), "trainer"));
     // A host that trusts the CA but has no certificate of its own: the
     // trainer's TLS refuses the link, so no answer comes within its wait.
     let stranger = tls_host(
@@ -543,7 +582,11 @@ fn a_host_killed_mid_run_leaves_the_figures_unchanged() {
     wait_rows(&d("cluster"), 3, 240);
     // Host a, its worker, policy and simulator, all at once.
     kill_group(&a);
+    let pgid = a.child.id();
     let _ = finish(a, 30, "killed host a");
+    // Its worker, policy and simulator die after it: their iceoryx2 nodes
+    // count as alive until they have, and a live run's files stay.
+    wait_group_gone(pgid, 30);
     clean_killed_host(&d("host-a"));
     let o = finish(t, 240, "trainer");
     let err = String::from_utf8_lossy(&o.stderr).to_string();
@@ -573,10 +616,10 @@ fn a_host_killed_mid_run_leaves_the_figures_unchanged() {
     );
 }
 
-fn signal_group(c: &Child, signal: libc::c_int) {
+fn signal_group(c: &Proc, signal: libc::c_int) {
     // SAFETY: killpg takes plain integers; the group is the child's own.
     unsafe {
-        libc::killpg(c.id() as libc::pid_t, signal);
+        libc::killpg(c.child.id() as libc::pid_t, signal);
     }
 }
 
@@ -585,34 +628,109 @@ fn signal_group(c: &Child, signal: libc::c_int) {
 /// silent with parts in hand, then continued. The trainer loses it, runs its
 /// parts on b, ignores what a sends late for batches that moved on, and
 /// takes a back once it answers again; the figures are those of `fgrl train`.
+/// The last lines each of `procs` wrote to stderr, for a failure message.
+fn tails(procs: &[(&str, &Proc)]) -> String {
+    let mut out = String::new();
+    for (what, p) in procs {
+        let err = p.stderr();
+        let lines: Vec<&str> = err.lines().collect();
+        let from = lines.len().saturating_sub(40);
+        out += &format!("--- {what} (stderr, last {} lines)\n", lines.len() - from);
+        for l in &lines[from..] {
+            out += l;
+            out.push('\n');
+        }
+    }
+    out
+}
+
+/// Waits up to `secs` until `pred` holds for the run's batches; `None`
+/// when it does, else why not (a process ended, or the time ran out).
+fn wait_batches(
+    run: &Path,
+    secs: u64,
+    procs: &mut [(&str, &mut Proc)],
+    pred: impl Fn(&[HostBatch]) -> bool,
+) -> Option<String> {
+    let t0 = Instant::now();
+    loop {
+        if pred(&host_batches(run)) {
+            return None;
+        }
+        for (what, p) in procs.iter_mut() {
+            if p.ended() {
+                return Some(format!("{what} ended"));
+            }
+        }
+        if t0.elapsed() > Duration::from_secs(secs) {
+            return Some(format!("not within {secs} s"));
+        }
+        std::thread::sleep(Duration::from_millis(200));
+    }
+}
+
+/// A partition, as the trainer sees one: host a (worker, policy,
+/// simulator), once it has run parts, stopped with SIGSTOP past
+/// `host_timeout` (5 s), so it goes silent with parts in hand, then
+/// continued. The trainer loses it, runs its parts on b, ignores what a
+/// sends late for batches that moved on, and takes a back once it answers
+/// again; the figures are those of `fgrl train`.
 #[test]
 fn a_host_silent_past_the_timeout_is_lost_then_taken_back_with_the_figures_unchanged() {
     let tmp = tempfile::tempdir().unwrap();
     let d = |n: &str| tmp.path().join(n);
-    let (t, port) = reference_and_trainer(17, 80, 16, tmp.path());
-    let a = host(port, TOKEN, "a", &d("host-a"));
-    let b = host(port, TOKEN, "b", &d("host-b"));
-    wait_rows(&d("cluster"), 3, 240);
+    let (mut t, port) = reference_and_trainer(17, 120, 16, tmp.path());
+    let mut a = host(port, TOKEN, "a", &d("host-a"));
+    let mut b = host(port, TOKEN, "b", &d("host-b"));
+    let fail = |why: String, t: &Proc, a: &Proc, b: &Proc| -> ! {
+        for p in [a, b, t] {
+            kill_group(p);
+        }
+        panic!(
+            "{why}\n{}",
+            tails(&[("trainer", t), ("host a", a), ("host b", b)])
+        );
+    };
+    let ran = |name: &'static str, after: u64| {
+        move |bs: &[HostBatch]| {
+            bs.iter()
+                .any(|x| x.name == name && x.generation >= after && x.parts > 0)
+        }
+    };
+    if let Some(why) = wait_batches(
+        &d("cluster"),
+        120,
+        &mut [
+            ("the trainer", &mut t),
+            ("host a", &mut a),
+            ("host b", &mut b),
+        ],
+        ran("a", 0),
+    ) {
+        fail(format!("host a ran no part: {why}"), &t, &a, &b);
+    }
     signal_group(&a, libc::SIGSTOP);
     std::thread::sleep(Duration::from_secs(9));
+    // Generations written so far (the header is one of the lines).
     let stopped_until = figures(&d("cluster")).len() as u64;
     signal_group(&a, libc::SIGCONT);
-    // Host a is admitted to a batch again, well before the run ends.
-    let t0 = Instant::now();
-    loop {
-        let back = host_batches(&d("cluster"))
-            .iter()
-            .any(|x| x.name == "a" && x.generation > stopped_until && x.parts > 0);
-        if back {
-            break;
-        }
-        if t0.elapsed() > Duration::from_secs(120) {
-            kill_group(&a);
-            kill_group(&b);
-            kill_group(&t);
-            panic!("host a was not taken back within 120 s of answering again");
-        }
-        std::thread::sleep(Duration::from_millis(200));
+    // Host a runs parts again, well before the run ends.
+    if let Some(why) = wait_batches(
+        &d("cluster"),
+        120,
+        &mut [
+            ("the trainer", &mut t),
+            ("host a", &mut a),
+            ("host b", &mut b),
+        ],
+        ran("a", stopped_until),
+    ) {
+        fail(
+            format!("host a was not taken back after generation {stopped_until}: {why}"),
+            &t,
+            &a,
+            &b,
+        );
     }
     let o = finish(t, 400, "trainer");
     let err = String::from_utf8_lossy(&o.stderr).to_string();

@@ -24,6 +24,7 @@ use anyhow::{bail, Context};
 
 use super::runtime::{fgrl_command, metrics_column};
 use super::suite::{BenchLog, ClusteringBench};
+use crate::cluster::traffic;
 use crate::config::RunConfig;
 use crate::metrics::{median, without_timing};
 use crate::processes::ProcessGraph;
@@ -86,19 +87,13 @@ fn cluster_run(config: &Path, sets: &[String], slots: usize, dir: &Path) -> anyh
 
 /// Bytes to and from each host per training batch (`profile/cluster.jsonl`).
 fn traffic(run: &Path) -> anyhow::Result<(Vec<f64>, Vec<f64>)> {
-    let path = run
-        .join("profile")
-        .join(crate::cluster::trainer::TRAFFIC_FILE);
+    let path = run.join("profile").join(traffic::TRAFFIC_FILE);
     let text = std::fs::read_to_string(&path).with_context(|| path.display().to_string())?;
     let (mut to_host, mut to_trainer) = (Vec::new(), Vec::new());
-    for line in text.lines() {
-        let v: serde_json::Value = serde_json::from_str(line)?;
-        if v["phase"] != "train" {
-            continue;
-        }
-        for h in v["hosts"].as_array().into_iter().flatten() {
-            to_host.push(h["bytes_to_host"].as_f64().unwrap_or(f64::NAN));
-            to_trainer.push(h["bytes_to_trainer"].as_f64().unwrap_or(f64::NAN));
+    for batch in traffic::parse(&text).into_iter().filter(|b| b.is_train()) {
+        for h in batch.hosts {
+            to_host.push(h.bytes_to_host as f64);
+            to_trainer.push(h.bytes_to_trainer as f64);
         }
     }
     Ok((to_host, to_trainer))

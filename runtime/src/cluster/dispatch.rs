@@ -73,6 +73,15 @@ pub enum Command {
         /// Parts it held that now run again elsewhere.
         requeued: Vec<usize>,
     },
+    /// `host` joined again while admitted (its worker started again, or it
+    /// lost sight of the trainer): the parts it held went back to the
+    /// queue, and it stays admitted.
+    Rejoined {
+        /// Who.
+        host: HostId,
+        /// Parts it held that run again.
+        requeued: Vec<usize>,
+    },
 }
 
 #[derive(Clone, Debug)]
@@ -138,11 +147,13 @@ impl<R> Dispatcher<R> {
     }
 
     /// A host joined with `slots` environment slots (or joined again: then
-    /// the parts it held run again, it lost them with its policy).
+    /// the parts it held run again, it lost them with its policy, and it
+    /// stays admitted: [`Command::Rejoined`]).
     pub fn join(&mut self, host: HostId, slots: usize, now: Instant) -> Vec<Command> {
         let mut out = Vec::new();
-        if self.hosts.contains_key(&host) {
-            out.extend(self.lose(host, "joined again", now));
+        if let Some(old) = self.hosts.remove(&host) {
+            let requeued = self.release(old);
+            out.push(Command::Rejoined { host, requeued });
         }
         self.hosts.insert(
             host,
@@ -169,13 +180,7 @@ impl<R> Dispatcher<R> {
         let Some(h) = self.hosts.remove(&host) else {
             return Vec::new();
         };
-        let mut requeued = Vec::new();
-        for p in h.in_flight {
-            if matches!(self.state[p], PartState::Running) && !self.held_elsewhere(p) {
-                self.state[p] = PartState::Queued;
-                requeued.push(p);
-            }
-        }
+        let requeued = self.release(h);
         let mut out = vec![Command::Lost {
             host,
             reason: reason.to_string(),
@@ -183,6 +188,19 @@ impl<R> Dispatcher<R> {
         }];
         out.extend(self.assign());
         out
+    }
+
+    /// Queues again the running parts that `h` (taken out of the hosts)
+    /// held and no other host holds; returns them.
+    fn release(&mut self, h: HostState) -> Vec<usize> {
+        let mut requeued = Vec::new();
+        for p in h.in_flight {
+            if matches!(self.state[p], PartState::Running) && !self.held_elsewhere(p) {
+                self.state[p] = PartState::Queued;
+                requeued.push(p);
+            }
+        }
+        requeued
     }
 
     fn held_elsewhere(&self, part: usize) -> bool {
@@ -560,12 +578,18 @@ mod tests {
             .done(2, 9, vec![1], t0)
             .unwrap_err()
             .contains("unknown part"));
-        // Joining again (a restarted host process keeps no parts).
+        // Joining again (a restarted host process keeps no parts): it stays
+        // admitted and gets its parts again.
         let cmds = d.join(1, 1, t0);
-        assert!(
-            matches!(&cmds[0], Command::Lost { host: 1, requeued, .. } if requeued == &vec![0, 1])
+        assert_eq!(
+            cmds[0],
+            Command::Rejoined {
+                host: 1,
+                requeued: vec![0, 1]
+            }
         );
         assert_eq!(sends(&cmds), vec![(1, 0), (1, 1)]);
+        assert_eq!(d.hosts(), vec![1, 2]);
     }
 
     #[test]

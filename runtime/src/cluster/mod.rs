@@ -19,7 +19,8 @@
 //! Modules: [`cli`] (the commands), [`wire`] (messages, keys, admission), [`dispatch`] (who runs
 //! what: a state machine without I/O), [`net`] (zenoh sessions),
 //! [`trainer`] (the trainer's runner, a thin driver around the
-//! dispatcher) and [`host`] (the worker host).
+//! dispatcher), [`traffic`] (its per-batch account of the hosts) and
+//! [`host`] (the worker host).
 //!
 //! This module owns the cross-host layer only: it must not change what a
 //! batch computes (seeds, job order and results are those of `fgrl train`),
@@ -30,6 +31,7 @@ pub mod cli;
 pub mod dispatch;
 pub mod host;
 pub mod net;
+pub mod traffic;
 pub mod trainer;
 pub mod wire;
 

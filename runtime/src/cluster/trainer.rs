@@ -22,6 +22,7 @@ use zenoh::sample::SampleKind;
 use zenoh::{Session, Wait};
 
 use super::dispatch::{BatchShape, Command, Dispatcher, HostId};
+use super::traffic::{self, BatchTraffic, HostTraffic, TRAFFIC_FILE};
 use super::wire::{
     self, Admission, Hello, JoinReply, PartMsg, PartOutcome, PartParams, ReturnsMsg, WireReturn,
 };
@@ -34,10 +35,6 @@ use crate::train::{BatchPhase, EpisodeBatch, EpisodeRunner, TrainError};
 pub(crate) const TOKEN_FILE: &str = "cluster-token";
 /// A parameter value of an explicit set on the wire (a MessagePack `f32`).
 const EXPLICIT_BYTES_PER_VALUE: usize = 5;
-
-/// Per-batch traffic and progress of every host, one JSON line per batch,
-/// in the run's profile folder.
-pub(crate) const TRAFFIC_FILE: &str = "cluster.jsonl";
 
 enum Event {
     Joined {
@@ -65,6 +62,20 @@ struct HostInfo {
     parts: u64,
     /// Parts sent with the generation's recipe instead of their sets.
     recipe_parts: u64,
+}
+
+impl HostInfo {
+    /// A lost host taken back: who it is and whether it gets explicit sets
+    /// stay; it holds no recipe, and the counters of the batch it was lost
+    /// in are not this batch's.
+    fn back(self) -> HostInfo {
+        HostInfo {
+            name: self.name,
+            slots: self.slots,
+            explicit: self.explicit,
+            ..HostInfo::default()
+        }
+    }
 }
 
 /// Runs batches on worker hosts joined over zenoh.
@@ -401,13 +412,23 @@ impl ClusterRunner {
                     batch.generation
                 );
                 tracing::info!(host = %format!("{host:016x}"), %name, slots, generation = batch.generation, "host joined");
-                self.lost.remove(&host);
+                // Known (joined again) or lost before: it keeps whether it
+                // gets explicit sets, but holds no recipe any more.
+                let known = match self.hosts.remove(&host) {
+                    Some(h) => h,
+                    None => self
+                        .lost
+                        .remove(&host)
+                        .map(HostInfo::back)
+                        .unwrap_or_default(),
+                };
                 self.hosts.insert(
                     host,
                     HostInfo {
                         name,
                         slots,
-                        ..HostInfo::default()
+                        recipe_of: None,
+                        ..known
                     },
                 );
                 self.dispatcher.join(host, slots, now)
@@ -420,13 +441,7 @@ impl ClusterRunner {
                         info.name, batch.generation
                     );
                     let slots = info.slots;
-                    self.hosts.insert(
-                        host,
-                        HostInfo {
-                            recipe_of: None,
-                            ..info
-                        },
-                    );
+                    self.hosts.insert(host, info.back());
                     self.dispatcher.join(host, slots, now)
                 }
                 None => {
@@ -508,6 +523,15 @@ impl ClusterRunner {
                     if let Some(info) = self.hosts.remove(&host) {
                         self.lost.insert(host, info);
                     }
+                }
+                Command::Rejoined { host, requeued } => {
+                    let name = self.hosts.get(&host).map_or("?".into(), |h| h.name.clone());
+                    eprintln!(
+                        "fgrl cluster: host {name} ({host:016x}) joined again; {} part(s) of generation {} it held run again",
+                        requeued.len(),
+                        batch.generation
+                    );
+                    tracing::info!(host = %format!("{host:016x}"), requeued = requeued.len(), "host joined again");
                 }
                 Command::Send { host, part } => {
                     let msg = self.part_msg(host, part, batch, lead, recipe_ok);
@@ -592,30 +616,34 @@ impl ClusterRunner {
     }
 
     fn log_batch(&mut self, batch: &EpisodeBatch, took: Duration) {
-        let hosts: Vec<serde_json::Value> = self
+        let hosts = self
             .hosts
             .iter()
-            .map(|(id, h)| {
-                serde_json::json!({
-                    "host": format!("{id:016x}"),
-                    "name": h.name,
-                    "slots": h.slots,
-                    "parts": h.parts,
-                    "recipe_parts": h.recipe_parts,
-                    "bytes_to_host": h.bytes_out,
-                    "bytes_to_trainer": h.bytes_in,
-                })
+            .map(|(id, h)| HostTraffic {
+                host: format!("{id:016x}"),
+                name: h.name.clone(),
+                slots: h.slots as u64,
+                parts: h.parts,
+                recipe_parts: h.recipe_parts,
+                bytes_to_host: h.bytes_out,
+                bytes_to_trainer: h.bytes_in,
             })
             .collect();
-        let line = serde_json::json!({
-            "generation": batch.generation,
-            "phase": if batch.phase == BatchPhase::Train { "train" } else { "eval" },
-            "seconds": took.as_secs_f64(),
-            "hosts": hosts,
-        });
+        let line = BatchTraffic {
+            generation: batch.generation,
+            phase: if batch.phase == BatchPhase::Train {
+                "train"
+            } else {
+                "eval"
+            }
+            .into(),
+            seconds: took.as_secs_f64(),
+            hosts,
+        };
         if let Some(f) = &mut self.traffic {
-            use std::io::Write;
-            writeln!(f, "{line}").ok();
+            if let Err(e) = traffic::append(f, &line) {
+                tracing::warn!(error = %e, "writing {TRAFFIC_FILE}");
+            }
         }
     }
 }
