@@ -38,9 +38,8 @@ pub(crate) fn keep_runs(study: &Study, out: &Path) -> Result<PathBuf, ReportErro
             if name == files::STATUS && !from.exists() {
                 continue;
             }
-            std::fs::copy(&from, dir.join(name)).map_err(|e| ReportError::Write {
-                path: dir.join(name).display().to_string(),
-                message: format!("copying {}: {e}", from.display()),
+            std::fs::copy(&from, dir.join(name)).map_err(|e| {
+                ReportError::write(&dir.join(name), format!("copying {}: {e}", from.display()))
             })?;
         }
         cells.push(entry_of(run));
@@ -58,23 +57,14 @@ pub(crate) fn keep_runs(study: &Study, out: &Path) -> Result<PathBuf, ReportErro
     };
     index.write(&fresh)?;
     if target.exists() {
-        std::fs::remove_dir_all(&target).map_err(|e| ReportError::Write {
-            path: target.display().to_string(),
-            message: e.to_string(),
-        })?;
+        std::fs::remove_dir_all(&target).map_err(|e| ReportError::write(&target, e))?;
     }
-    std::fs::rename(&fresh, &target).map_err(|e| ReportError::Write {
-        path: target.display().to_string(),
-        message: e.to_string(),
-    })?;
+    std::fs::rename(&fresh, &target).map_err(|e| ReportError::write(&target, e))?;
     Ok(target)
 }
 
 fn mkdir(dir: &Path) -> Result<(), ReportError> {
-    std::fs::create_dir_all(dir).map_err(|e| ReportError::Write {
-        path: dir.display().to_string(),
-        message: e.to_string(),
-    })
+    std::fs::create_dir_all(dir).map_err(|e| ReportError::write(dir, e))
 }
 
 /// The run's sweep-index entry, pointing at its kept folder; a lone run

@@ -56,6 +56,16 @@ pub enum ReportError {
     },
 }
 
+impl ReportError {
+    /// Writing (or copying, renaming, making) `path` failed with `why`.
+    pub(crate) fn write(path: &Path, why: impl std::fmt::Display) -> Self {
+        ReportError::Write {
+            path: path.display().to_string(),
+            message: why.to_string(),
+        }
+    }
+}
+
 /// What `fgrl report` wrote.
 #[derive(Clone, Debug)]
 pub struct ReportOutput {
@@ -68,10 +78,7 @@ pub struct ReportOutput {
 }
 
 fn write(path: &Path, text: &str) -> Result<PathBuf, ReportError> {
-    std::fs::write(path, text).map_err(|e| ReportError::Write {
-        path: path.display().to_string(),
-        message: e.to_string(),
-    })?;
+    std::fs::write(path, text).map_err(|e| ReportError::write(path, e))?;
     Ok(path.to_path_buf())
 }
 
@@ -365,10 +372,7 @@ pub fn report_all_to(
 ) -> Result<ReportOutput, ReportError> {
     let study = Study::load_all(dirs)?;
     let out = out.to_path_buf();
-    std::fs::create_dir_all(&out).map_err(|e| ReportError::Write {
-        path: out.display().to_string(),
-        message: e.to_string(),
-    })?;
+    std::fs::create_dir_all(&out).map_err(|e| ReportError::write(&out, e))?;
     let mut files = Vec::new();
     let (header, cells, csv) = if study.is_clustering() {
         let rows: Vec<_> = study

@@ -211,11 +211,9 @@ pub(crate) fn write_figure(dir: &Path, fig: &Figure) -> Result<(PathBuf, PathBuf
     let dims = size(fig);
     let svg = dir.join(format!("{}.svg", fig.stem));
     let png = dir.join(format!("{}.png", fig.stem));
-    let fail = |path: &Path, m: String| ReportError::Write {
-        path: path.display().to_string(),
-        message: m,
-    };
-    draw(SVGBackend::new(&svg, dims).into_drawing_area(), fig).map_err(|m| fail(&svg, m))?;
-    draw(BitMapBackend::new(&png, dims).into_drawing_area(), fig).map_err(|m| fail(&png, m))?;
+    draw(SVGBackend::new(&svg, dims).into_drawing_area(), fig)
+        .map_err(|m| ReportError::write(&svg, m))?;
+    draw(BitMapBackend::new(&png, dims).into_drawing_area(), fig)
+        .map_err(|m| ReportError::write(&png, m))?;
     Ok((svg, png))
 }
