@@ -6,13 +6,17 @@ Evaluates RUN_DIR's best parameters on EPISODES single-episode evaluations
 graph is the run's, only the initial labels differ) and prints the success
 rate, how many nodes the failed episodes end wrong (a node is wrong when its
 label is not its community's majority label), the nodes most often wrong,
-and the nodes whose edges do not single out their own community (no edge
-inside it, or at least as many into another one).
+the nodes whose edges do not single out their own community (no edge
+inside it, or at least as many into another one), and the task's reward
+before the solving bonus, -(L_cut + L_orth), of the communities against the
+communities with one such node moved to a community it has an edge into:
+is the reward's optimum the communities, or do such nodes mislead it?
 
     scripts/clustering-errors.py RUN_DIR [EPISODES]   (FGRL=path/to/fgrl)
 """
 import collections
 import json
+import math
 import os
 import subprocess
 import sys
@@ -63,6 +67,34 @@ def main():
             or edges[n][community[n]] == 0]
     print("nodes whose edges do not single out their community:",
           ", ".join(f"{n} {dict(edges[n])} (own {community[n]})" for n in weak))
+    edge_list = header["levels"][0]["edges"]
+    cut_by_volume = header["env_config"].get("cut_denominator") == "volume"
+    truth = [community[n] for n in sorted(community)]
+    base = reward(truth, edge_list, len(communities), cut_by_volume)
+    print(f"reward before the bonus, -(L_cut + L_orth), of the communities: {base:.4f}; with one node moved:")
+    for n in weak:
+        for c in sorted(c for c in edges[n] if c != community[n]):
+            moved = list(truth)
+            moved[n] = c
+            r = reward(moved, edge_list, len(communities), cut_by_volume)
+            print(f"  node {n} to community {c}: {r:.4f} ({r - base:+.4f})")
+
+
+def reward(labels, edge_list, beta, cut_by_volume):
+    """-(L_cut + L_orth) of a labelling, as sim/src/clustering.rs defines it."""
+    degree = collections.Counter()
+    for a, b in edge_list:
+        degree[a] += 1
+        degree[b] += 1
+    weight = {(a, b): 1 / math.sqrt(degree[a] * degree[b]) for a, b in edge_list}
+    inside = sum(2 * w for (a, b), w in weight.items() if labels[a] == labels[b])
+    denominator = sum(degree.values()) if cut_by_volume else sum(2 * w for w in weight.values())
+    l_cut = -inside / denominator
+    sizes = collections.Counter(labels)
+    counts = [sizes.get(k, 0) for k in range(beta)]
+    norm = math.sqrt(sum(x * x for x in counts))
+    l_orth = math.sqrt(sum((x / norm - 1 / math.sqrt(beta)) ** 2 for x in counts))
+    return -(l_cut + l_orth)
 
 
 if __name__ == "__main__":
