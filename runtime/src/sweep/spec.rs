@@ -12,6 +12,8 @@
 //! reference = "clustering"   # the paper's table this sweep reproduces (a label: the
 //!                            # report puts the paper's values by each cell's task)
 //! order = "seed-major"       # run every cell's first seed first (default "grid")
+//! seed_keys = ["env.seed"]   # keys that take each cell's seed too (here: every
+//!                            # seed trains on a graph of its own)
 //!
 //! [axes]                     # the grid: every combination of these values
 //! env.beta = [2, 4, 6]
@@ -27,8 +29,9 @@
 //!
 //! Cells are the variants × the axes (in file order, the last axis varying
 //! fastest) × the seeds. A cell's overrides are applied in the order
-//! `sweep.set`, the variant's `set`, the axes, then `run.seed` and
-//! `run.threads`, exactly as `--set` would apply them to the base config.
+//! `sweep.set`, the variant's `set`, the axes, then `run.seed` (and the
+//! `seed_keys`) and `run.threads`, exactly as `--set` would apply them to
+//! the base config.
 
 use std::path::{Path, PathBuf};
 
@@ -99,6 +102,8 @@ struct SweepTable {
     reference: Option<String>,
     #[serde(default)]
     order: RunOrder,
+    #[serde(default)]
+    seed_keys: Vec<String>,
 }
 
 /// In which order a sweep runs its cells (it changes no cell).
@@ -172,6 +177,9 @@ pub struct SweepSpec {
     pub reference: Option<String>,
     /// The order cells run in.
     pub order: RunOrder,
+    /// Config keys set to each cell's seed besides `run.seed` (`env.seed`:
+    /// the task instance drawn per seed, not one for all seeds).
+    pub seed_keys: Vec<String>,
     /// The grid's axes.
     pub axes: Vec<Axis>,
     /// The variants (empty: one unnamed variant).
@@ -329,6 +337,18 @@ impl SweepSpec {
             }
             axes.push(Axis { key, values });
         }
+        for key in &s.seed_keys {
+            if matches!(key.as_str(), "run.seed" | "run.threads") {
+                return Err(invalid(format!(
+                    "sweep.seed_keys lists {key}, which the sweep sets itself"
+                )));
+            }
+            if axes.iter().any(|a| &a.key == key) {
+                return Err(invalid(format!(
+                    "sweep.seed_keys lists {key}, which is also an axis: a cell would set it twice"
+                )));
+            }
+        }
         let mut variants = Vec::new();
         for (i, v) in file.variants.into_iter().enumerate() {
             if v.name.is_empty() || sanitize(&v.name) != v.name {
@@ -357,6 +377,7 @@ impl SweepSpec {
             out: s.out,
             reference: s.reference,
             order: s.order,
+            seed_keys: s.seed_keys,
             axes,
             variants,
         })
@@ -429,6 +450,7 @@ impl SweepSpec {
                 for &seed in &self.seeds {
                     let mut o = overrides.clone();
                     o.push(format!("run.seed={seed}"));
+                    o.extend(self.seed_keys.iter().map(|k| format!("{k}={seed}")));
                     o.push(format!("run.threads={}", self.threads));
                     cells.push(CellSpec {
                         name: format!("{group}-s{seed}"),
@@ -597,5 +619,32 @@ mod tests {
         assert!(m.contains("two variants"), "{m}");
         let m = bad(&format!("{head}[axes]\nenv.beta = []\n"));
         assert!(m.contains("no values"), "{m}");
+        let m = bad(&format!("{head}seed_keys = [\"run.seed\"]\n"));
+        assert!(m.contains("sweep.seed_keys lists run.seed"), "{m}");
+        let m = bad(&format!(
+            "{head}seed_keys = [\"env.seed\"]\n[axes]\nenv.seed = [1]\n"
+        ));
+        assert!(m.contains("also an axis"), "{m}");
+    }
+
+    #[test]
+    fn seed_keys_take_each_cells_seed() {
+        let s = spec(
+            r#"
+            [sweep]
+            name = "t"
+            base = "b.toml"
+            seeds = [3, 4]
+            seed_keys = ["env.seed"]
+            [axes]
+            env.beta = [6]
+            "#,
+        );
+        let cells = s.cells().unwrap();
+        assert_eq!(cells[1].name, "beta6-s4");
+        assert_eq!(
+            cells[1].overrides,
+            ["env.beta=6", "run.seed=4", "env.seed=4", "run.threads=1"]
+        );
     }
 }
