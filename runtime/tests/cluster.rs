@@ -100,6 +100,17 @@ impl Proc {
     }
 }
 
+/// A test that panics leaves no process behind: the group of a child still
+/// running is killed when its `Proc` goes.
+impl Drop for Proc {
+    fn drop(&mut self) {
+        if !self.ended() {
+            kill_group(self);
+            self.child.wait().ok();
+        }
+    }
+}
+
 /// Spawns `c` as [`Proc`], its stderr into `stderr`.
 fn spawn_group(mut c: Command, stderr: PathBuf) -> Proc {
     let file = std::fs::File::create(&stderr).unwrap();
@@ -218,11 +229,29 @@ fn kill_group(c: &Proc) {
     }
 }
 
-/// Waits until no process of group `pgid` is left (at most `secs`).
+/// Live (not zombie) processes of group `pgid`, from /proc: a killed
+/// host's children are reparented, and an init that does not reap leaves
+/// them as zombies, which hold no iceoryx2 node.
+fn live_in_group(pgid: u32) -> usize {
+    let Ok(dir) = std::fs::read_dir("/proc") else {
+        return 0;
+    };
+    dir.flatten()
+        .filter_map(|e| std::fs::read_to_string(e.path().join("stat")).ok())
+        .filter(|stat| {
+            // pid (comm) state ppid pgrp ...: comm may hold spaces, so
+            // split after its closing parenthesis.
+            let rest = stat.rsplit_once(") ").map_or("", |(_, r)| r);
+            let f: Vec<&str> = rest.split_whitespace().collect();
+            f.len() > 2 && f[0] != "Z" && f[2] == pgid.to_string()
+        })
+        .count()
+}
+
+/// Waits until no live process of group `pgid` is left (at most `secs`).
 fn wait_group_gone(pgid: u32, secs: u64) {
     let t0 = Instant::now();
-    // SAFETY: killpg with signal 0 only asks whether the group has members.
-    while unsafe { libc::killpg(pgid as libc::pid_t, 0) } == 0 {
+    while live_in_group(pgid) > 0 {
         assert!(
             t0.elapsed() < Duration::from_secs(secs),
             "process group {pgid} still there {secs} s after SIGKILL"
