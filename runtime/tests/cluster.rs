@@ -79,8 +79,8 @@ fn train(cfg: &Path, sets: &[String], out: &Path) {
     );
 }
 
-/// Its own process group: the test can kill it with everything it started.
-/// A child in a process group of its own, its stderr going to a file: a
+/// A child in a process group of its own (the test can kill it with
+/// everything it started), its stderr going to a file: a
 /// pipe nobody reads while the child runs would stop it once full, and the
 /// file can be shown while it still runs (a test that gives up on it).
 struct Proc {
@@ -652,11 +652,6 @@ fn signal_group(c: &Proc, signal: libc::c_int) {
     }
 }
 
-/// A partition, as the trainer sees one: host a (worker, policy,
-/// simulator) stopped with SIGSTOP past `host_timeout` (5 s), so it goes
-/// silent with parts in hand, then continued. The trainer loses it, runs its
-/// parts on b, ignores what a sends late for batches that moved on, and
-/// takes a back once it answers again; the figures are those of `fgrl train`.
 /// The last lines each of `procs` wrote to stderr, for a failure message.
 fn tails(procs: &[(&str, &Proc)]) -> String {
     let mut out = String::new();
@@ -711,10 +706,8 @@ fn a_host_silent_past_the_timeout_is_lost_then_taken_back_with_the_figures_uncha
     let (mut t, port) = reference_and_trainer(17, 120, 16, tmp.path());
     let mut a = host(port, TOKEN, "a", &d("host-a"));
     let mut b = host(port, TOKEN, "b", &d("host-b"));
+    // The processes' groups are killed as the panic drops them.
     let fail = |why: String, t: &Proc, a: &Proc, b: &Proc| -> ! {
-        for p in [a, b, t] {
-            kill_group(p);
-        }
         panic!(
             "{why}\n{}",
             tails(&[("trainer", t), ("host a", a), ("host b", b)])
@@ -740,7 +733,8 @@ fn a_host_silent_past_the_timeout_is_lost_then_taken_back_with_the_figures_uncha
     }
     signal_group(&a, libc::SIGSTOP);
     std::thread::sleep(Duration::from_secs(9));
-    // Generations written so far (the header is one of the lines).
+    // metrics.csv's lines, its header included: one more than the
+    // generations written while a was stopped.
     let stopped_until = figures(&d("cluster")).len() as u64;
     signal_group(&a, libc::SIGCONT);
     // Host a runs parts again, well before the run ends.
@@ -752,7 +746,7 @@ fn a_host_silent_past_the_timeout_is_lost_then_taken_back_with_the_figures_uncha
             ("host a", &mut a),
             ("host b", &mut b),
         ],
-        ran("a", stopped_until),
+        ran("a", stopped_until + 1),
     ) {
         fail(
             format!("host a was not taken back after generation {stopped_until}: {why}"),

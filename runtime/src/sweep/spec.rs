@@ -127,6 +127,12 @@ struct VariantFile {
     set: toml::Table,
 }
 
+/// Keys every cell gets from `sweep.seeds` and `sweep.threads`, which no
+/// axis or seed key may set.
+fn set_by_the_sweep(key: &str) -> bool {
+    matches!(key, "run.seed" | "run.threads")
+}
+
 fn default_seeds() -> Vec<u64> {
     vec![1]
 }
@@ -325,7 +331,7 @@ impl SweepSpec {
             if values.is_empty() {
                 return Err(invalid(format!("axes.{key} has no values")));
             }
-            if matches!(key.as_str(), "run.seed" | "run.threads") {
+            if set_by_the_sweep(&key) {
                 return Err(invalid(format!(
                     "axes.{key}: set it with sweep.{} instead",
                     if key == "run.seed" {
@@ -338,7 +344,7 @@ impl SweepSpec {
             axes.push(Axis { key, values });
         }
         for key in &s.seed_keys {
-            if matches!(key.as_str(), "run.seed" | "run.threads") {
+            if set_by_the_sweep(key) {
                 return Err(invalid(format!(
                     "sweep.seed_keys lists {key}, which the sweep sets itself"
                 )));
