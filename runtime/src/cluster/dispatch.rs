@@ -365,7 +365,7 @@ impl<R> Dispatcher<R> {
 
     /// Cuts the next part: as many sets as fill `slots` (at least one; the
     /// leading evaluation's episodes count in the first part's), or more
-    /// when [`Dispatcher::guided`].
+    /// when [`Dispatcher::guided`] (then in whole rounds of `slots`).
     fn cut_next(&mut self, shape: BatchShape, slots: usize) -> usize {
         let first = self.parts.is_empty();
         let lead = if first { shape.lead_eval } else { 0 };
@@ -374,6 +374,11 @@ impl<R> Dispatcher<R> {
         let mut want = slots.saturating_sub(lead).div_ceil(eps).max(1);
         if self.guided {
             want = want.max(remaining.div_ceil(2 * self.hosts.len().max(1)));
+            // Whole rounds of the host's slots: every part is a batch of its
+            // own to the host's policy, so one that ends with a partial
+            // round leaves slots idle for an episode's length.
+            let rounds = (lead + want * eps).div_ceil(slots.max(1));
+            want = ((rounds * slots.max(1)).saturating_sub(lead) / eps).max(1);
         }
         let num_sets = want.min(remaining);
         let index = self.parts.len();
@@ -620,8 +625,12 @@ mod tests {
         }
         let sizes: Vec<usize> = d.parts().iter().map(|p| p.num_sets).collect();
         assert_eq!(
-            sizes[0], 10,
-            "a quarter of 40 sets over two hosts: {sizes:?}"
+            sizes[0], 12,
+            "a quarter of 40 sets over two hosts, in whole rounds of 4 slots: {sizes:?}"
+        );
+        assert!(
+            sizes[..sizes.len() - 1].iter().all(|n| n % 4 == 0),
+            "whole rounds but the rest: {sizes:?}"
         );
         assert!(sizes.windows(2).all(|w| w[0] >= w[1]), "{sizes:?}");
         assert!(
@@ -633,5 +642,24 @@ mod tests {
             "fewer parts than one per 4 slots: {sizes:?}"
         );
         assert_eq!(d.take_results().unwrap(), (0..40).collect::<Vec<_>>());
+    }
+
+    #[test]
+    fn guided_parts_with_a_leading_evaluation_are_whole_rounds_of_the_hosts_slots() {
+        let t0 = Instant::now();
+        let mut d = Dispatcher::<usize>::new(Duration::from_secs(5));
+        d.join(1, 8, t0);
+        d.join(2, 8, t0);
+        // Walker's batch: 8 evaluation episodes, then 64 sets of one episode.
+        d.start(shape(8, 64, 1));
+        while let Some((&h, _)) = d.hosts.iter().find(|(_, s)| !s.in_flight.is_empty()) {
+            let p = d.hosts[&h].in_flight[0];
+            finish(&mut d, h, p, t0);
+        }
+        let jobs: Vec<usize> = d.parts().iter().map(|p| p.jobs(1)).collect();
+        assert!(jobs.iter().all(|j| j % 8 == 0), "{jobs:?}");
+        assert_eq!(jobs.iter().sum::<usize>(), 72);
+        assert_eq!(d.parts()[0].lead_eval, 8);
+        assert_eq!(d.take_results().unwrap(), (0..72).collect::<Vec<_>>());
     }
 }
