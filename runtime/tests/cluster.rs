@@ -173,6 +173,11 @@ fn resume_trainer(port: u16, out: &Path) -> Proc {
 }
 
 fn host(port: u16, token: &str, name: &str, dir: &Path) -> Proc {
+    host_with(port, token, name, dir, &[])
+}
+
+/// [`host`] with more flags of `fgrl host`.
+fn host_with(port: u16, token: &str, name: &str, dir: &Path, more: &[&str]) -> Proc {
     let mut c = Command::new(FGRL);
     c.arg("host")
         .arg("--connect")
@@ -190,7 +195,8 @@ fn host(port: u16, token: &str, name: &str, dir: &Path) -> Proc {
         .arg("--dir")
         .arg(dir)
         .arg("--wait")
-        .arg("60");
+        .arg("60")
+        .args(more);
     spawn_group(c, stderr_file(dir, "host"))
 }
 
@@ -826,4 +832,50 @@ fn a_trainer_killed_and_resumed_is_rejoined_and_every_generation_appears_once() 
     let f = figures(&d("cluster"));
     assert_eq!(f.len(), 31, "header + 30 generations, each once: {f:?}");
     assert_eq!(f, figures(&d("train")), "cluster and train differ");
+}
+
+#[test]
+fn a_host_whose_trainer_went_away_for_good_ends_and_says_why() {
+    let tmp = tempfile::tempdir().unwrap();
+    let d = |n: &str| tmp.path().join(n);
+    let port = free_port();
+    let cfg = config("clustering/fgnn.toml");
+    let t = trainer(&cfg, &clustering(13, 200, 16), port, &d("cluster"));
+    let a = host_with(port, TOKEN, "a", &d("host-a"), &["--rejoin-wait", "3"]);
+    wait_rows(&d("cluster"), 2, 240);
+    kill_group(&t);
+    let _ = finish(t, 30, "killed trainer");
+    let pgid = a.child.id();
+    let o = finish(a, 90, "host a");
+    let err = String::from_utf8_lossy(&o.stderr).to_string();
+    assert!(!o.status.success(), "host a: {:?}\n{err}", o.status);
+    assert!(
+        err.contains("did not come back") && err.contains("--rejoin-wait 3"),
+        "{err}"
+    );
+    // Its policy and simulators went with it.
+    wait_group_gone(pgid, 30);
+}
+
+#[test]
+fn a_host_given_cpus_it_cannot_have_says_which() {
+    let tmp = tempfile::tempdir().unwrap();
+    let o = Command::new(FGRL)
+        .args([
+            "host",
+            "--connect",
+            &endpoint(free_port()),
+            "--token",
+            TOKEN,
+        ])
+        .args(["--cpus", "0,1000", "--wait", "1", "--dir"])
+        .arg(tmp.path())
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(!o.status.success());
+    assert!(
+        err.contains("--cpus 0,1000: CPU 1000 not available"),
+        "{err}"
+    );
 }

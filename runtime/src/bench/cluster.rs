@@ -14,8 +14,11 @@
 //!   aside) are identical.
 //!
 //! The two hosts get one simulator with the config's slots each and a policy
-//! of one lane; the launched run gets the config's process graph with two
-//! simulators. No netem namespace: it needs privileges the bench does not ask for.
+//! of one lane, each on half of the machine's CPUs (`fgrl host --cpus`), as
+//! two machines would have them (on two cores a host's lane and simulator
+//! are then pinned to its CPU, as the launched run's are to theirs); the
+//! launched run gets the config's process graph with two simulators and
+//! all the CPUs. No netem namespace: it needs privileges the bench does not ask for.
 
 use std::path::Path;
 use std::process::{Child, Stdio};
@@ -30,8 +33,9 @@ use crate::metrics::{median, without_timing};
 use crate::processes::ProcessGraph;
 use fgrl_ipc::profiler::Hop;
 
-/// Back-to-back pairs measured.
-pub(crate) const PAIRS: usize = 3;
+/// Back-to-back pairs measured: the two runs of a pair are 10 % apart from
+/// one pair to the next on a shared machine, so the median needs several.
+pub(crate) const PAIRS: usize = 6;
 const TOKEN: &str = "fgrl-bench-cluster";
 
 /// Steady-state env steps per second of a finished run (generations 1..).
@@ -66,10 +70,18 @@ fn cluster_run(config: &Path, sets: &[String], slots: usize, dir: &Path) -> anyh
         .stderr(Stdio::null())
         .spawn()?;
     let mut hosts = Vec::new();
-    for name in ["a", "b"] {
+    let cores = crate::roles::allowed_cpus();
+    for (i, name) in ["a", "b"].into_iter().enumerate() {
         let mut c = std::process::Command::new(std::env::current_exe()?);
-        c.arg("host")
-            .args(["--connect", &endpoint, "--token", TOKEN, "--name", name])
+        c.arg("host");
+        if cores.len() >= 2 {
+            // Each host on CPUs of its own, as on a machine of its own.
+            let half = cores.len() / 2;
+            let mine = &cores[i * half..(i + 1) * half];
+            let list: Vec<String> = mine.iter().map(|c| c.to_string()).collect();
+            c.args(["--cpus", &list.join(",")]);
+        }
+        c.args(["--connect", &endpoint, "--token", TOKEN, "--name", name])
             .args(["--sims", "1", "--slots", &slots.to_string()])
             .args(["--set", "processes.policy.threads=1", "--dir"])
             .arg(dir.join(format!("host-{name}")))
@@ -124,6 +136,12 @@ pub(crate) fn cluster_suite(opts: &ClusteringBench, log: &mut BenchLog) -> anyho
     let (mut ratios, mut same) = (Vec::new(), true);
     for pair in 0..PAIRS {
         let launched = tmp.path().join(format!("launch-{pair}"));
+        let dir = tmp.path().join(format!("cluster-{pair}"));
+        // Every other pair runs the cluster first, so a machine that gets
+        // slower or faster over the suite favours neither side.
+        if pair % 2 == 1 {
+            cluster_run(opts.config, &sets, graph.slots, &dir)?;
+        }
         let mut s = sets.clone();
         s.push("processes.sim.count=2".into());
         let o = fgrl_command("launch", opts.config, &s, &launched)?.output()?;
@@ -134,8 +152,9 @@ pub(crate) fn cluster_suite(opts: &ClusteringBench, log: &mut BenchLog) -> anyho
                 String::from_utf8_lossy(&o.stderr)
             );
         }
-        let dir = tmp.path().join(format!("cluster-{pair}"));
-        cluster_run(opts.config, &sets, graph.slots, &dir)?;
+        if pair % 2 == 0 {
+            cluster_run(opts.config, &sets, graph.slots, &dir)?;
+        }
         let run = dir.join("run");
         let ratio = steps_per_second(&run)? / steps_per_second(&launched)?;
         log.record(

@@ -91,6 +91,17 @@ pub struct HostArgs {
     /// Seconds to wait for the trainer's first answer.
     #[arg(long, default_value_t = 120.0)]
     pub wait: f64,
+    /// Seconds to wait for a trainer that went away to come back (a
+    /// restarted trainer of the run is joined again); past them the host
+    /// ends with an error, so that a batch job frees its allocation.
+    #[arg(long, default_value_t = 600.0)]
+    pub rejoin_wait: f64,
+    /// Run the host, its policy and its simulators on these CPUs only
+    /// (`1`, `0-3`, `0,2`: as `taskset -c`), as on a machine of their own:
+    /// for several hosts on one large machine. The policy then sees only
+    /// these cores (its lanes pin to them).
+    #[arg(long, value_name = "LIST")]
+    pub cpus: Option<String>,
 }
 
 /// `fgrl host-worker`: the serving process `fgrl host` starts.
@@ -118,6 +129,9 @@ pub struct HostWorkerArgs {
     /// `[cluster]` settings (TLS, timeout).
     #[arg(long)]
     pub cluster_config: Option<PathBuf>,
+    /// Seconds to wait for a trainer that went away (`fgrl host --rejoin-wait`).
+    #[arg(long, default_value_t = 600.0)]
+    pub rejoin_wait: f64,
 }
 
 /// The `[cluster]` table of a TOML file (defaults without a file).
@@ -255,6 +269,9 @@ pub fn cluster_cmd(a: ClusterArgs) -> Result<i32> {
 
 /// `fgrl host`.
 pub fn host_cmd(a: HostArgs) -> Result<i32> {
+    if let Some(list) = &a.cpus {
+        restrict_host_to(list)?;
+    }
     let token = match a.token.clone() {
         Some(t) => t,
         None => std::env::var("FGRL_CLUSTER_TOKEN")
@@ -306,6 +323,8 @@ pub fn host_cmd(a: HostArgs) -> Result<i32> {
         me.name.clone(),
         "--slots".into(),
         me.slots.to_string(),
+        "--rejoin-wait".into(),
+        a.rejoin_wait.max(0.0).to_string(),
     ];
     if let Some(p) = &a.cluster_config {
         args.extend(["--cluster-config".to_string(), p.display().to_string()]);
@@ -329,6 +348,26 @@ pub fn host_cmd(a: HostArgs) -> Result<i32> {
     })
 }
 
+/// `fgrl host --cpus LIST`: this process and all it starts on `LIST`.
+fn restrict_host_to(list: &str) -> Result<()> {
+    use crate::roles::{allowed_cpus, parse_cpu_list, restrict_to_cpus};
+    let cpus = parse_cpu_list(list).map_err(|e| anyhow::anyhow!("--cpus: {e}"))?;
+    let allowed = allowed_cpus();
+    let missing: Vec<String> = cpus
+        .iter()
+        .filter(|c| !allowed.contains(c))
+        .map(|c| c.to_string())
+        .collect();
+    if !missing.is_empty() {
+        anyhow::bail!(
+            "--cpus {list}: CPU {} not available to this process (it may use {:?})",
+            missing.join(", "),
+            allowed
+        );
+    }
+    restrict_to_cpus(&cpus).with_context(|| format!("--cpus {list}"))
+}
+
 /// `fgrl host-worker`.
 pub fn host_worker_cmd(a: HostWorkerArgs) -> Result<i32> {
     let config = RunConfig::load(&a.run.config, &a.run.set)?;
@@ -348,13 +387,15 @@ pub fn host_worker_cmd(a: HostWorkerArgs) -> Result<i32> {
             slots: a.slots,
         },
         profile_dir: a.run.profile_dir,
+        rejoin_wait: Duration::from_secs_f64(a.rejoin_wait.max(0.0)),
     };
     match serve(plan) {
         Ok(()) => Ok(exit::OK),
         Err(ClusterError::Stopped) | Err(ClusterError::Ipc(fgrl_ipc::IpcError::Stopped)) => {
             Ok(exit::INTERRUPTED)
         }
-        Err(e @ ClusterError::Refused(_)) => {
+        // A restart fixes neither: the supervisor must end the host.
+        Err(e @ (ClusterError::Refused(_) | ClusterError::NoTrainer(_))) => {
             eprintln!("fgrl host-worker: error: {e}");
             Ok(exit::FATAL)
         }

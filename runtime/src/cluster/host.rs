@@ -163,6 +163,9 @@ pub struct WorkerPlan {
     pub me: HostIdentity,
     /// Where the host's profile goes.
     pub profile_dir: Option<std::path::PathBuf>,
+    /// How long a trainer that went away may stay away before the worker
+    /// gives up (with [`ClusterError::NoTrainer`]).
+    pub rejoin_wait: Duration,
 }
 
 enum Incoming {
@@ -238,7 +241,7 @@ pub fn serve(plan: WorkerPlan) -> Result<(), ClusterError> {
         .map_err(|e| net_err("host presence", e))?;
     let beating = Arc::new(AtomicBool::new(true));
     let beat = beat_thread(session.clone(), run.clone(), plan.me.host, beating.clone());
-    let r = serve_loop(&session, &plan.me, &run, &rx, &mut runner);
+    let r = serve_loop(&session, &plan, &run, &rx, &mut runner);
     beating.store(false, Ordering::SeqCst);
     beat.join().ok();
     if r.is_ok() {
@@ -273,13 +276,16 @@ fn beat_thread(
 
 fn serve_loop(
     session: &Session,
-    me: &HostIdentity,
+    plan: &WorkerPlan,
     run: &str,
     rx: &mpsc::Receiver<Incoming>,
     runner: &mut IpcRunner,
 ) -> Result<(), ClusterError> {
-    // The trainer process this host is joined to (none: joining).
+    let me = &plan.me;
+    // The trainer process this host is joined to (none: joining), and since
+    // when it has none.
     let mut trainer: Option<u64> = None;
+    let mut alone_since = Some(Instant::now());
     let mut cache: Option<RecipeCache> = None;
     let mut local_session = random_id();
     let mut joined_once = false;
@@ -296,6 +302,13 @@ fn serve_loop(
                 );
                 trainer = Some(w.trainer_session);
                 joined_once = true;
+                alone_since = None;
+            } else if let Some(since) = alone_since.filter(|s| s.elapsed() > plan.rejoin_wait) {
+                return Err(ClusterError::NoTrainer(format!(
+                    "the trainer of run {run} went away {:.0} s ago and did not come back (fgrl host --rejoin-wait {})",
+                    since.elapsed().as_secs_f64(),
+                    plan.rejoin_wait.as_secs_f64()
+                )));
             }
         }
         match rx.recv_timeout(Duration::from_millis(250)) {
@@ -306,6 +319,7 @@ fn serve_loop(
             Ok(Incoming::TrainerGone) => {
                 if trainer.take().is_some() {
                     eprintln!("fgrl host: the trainer went away; joining it again when it is back");
+                    alone_since = Some(Instant::now());
                 }
                 cache = None;
             }

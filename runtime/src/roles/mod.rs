@@ -112,14 +112,79 @@ pub(crate) fn protocol(e: String) -> IpcError {
 
 /// The CPU a policy lane, and the launched simulators it serves, run on when
 /// `processes.policy.pin` is in effect ([`ProcessGraph::pins`]): lane `k` on
-/// CPU `k mod cores`, and the simulator of seat `s` on its lane's CPU. A simulator and the thread that computes its
+/// the process's CPU `k mod cores` ([`lane_cpu`]), and the simulator of seat `s` on its lane's CPU. A simulator and the thread that computes its
 /// actions then wake each other on one CPU (cheap), not across CPUs.
 pub(crate) fn sim_cpu(seat: usize, lanes: usize) -> usize {
     lane_cpu(seat % lanes.max(1))
 }
 
+/// Lane `k`'s CPU: the `k mod n`-th of the `n` CPUs this process may run on
+/// (all of the machine's, or those `fgrl host --cpus` gave the host).
 pub(crate) fn lane_cpu(lane: usize) -> usize {
-    lane % std::thread::available_parallelism().map_or(1, |n| n.get())
+    let cpus = allowed_cpus();
+    cpus.get(lane % cpus.len().max(1)).copied().unwrap_or(0)
+}
+
+/// The CPUs this process may run on (its affinity mask), ascending.
+pub(crate) fn allowed_cpus() -> Vec<usize> {
+    // SAFETY: cpu_set_t is plain data, zeroed is the empty set;
+    // sched_getaffinity fills it for pid 0 (this thread) given its size, and
+    // CPU_ISSET reads it.
+    unsafe {
+        let mut set: libc::cpu_set_t = std::mem::zeroed();
+        if libc::sched_getaffinity(0, std::mem::size_of::<libc::cpu_set_t>(), &mut set) != 0 {
+            return vec![0];
+        }
+        (0..libc::CPU_SETSIZE as usize)
+            .filter(|&c| libc::CPU_ISSET(c, &set))
+            .collect()
+    }
+}
+
+/// Restricts this process, and every thread and process it starts after
+/// the call, to `cpus` (a host given CPUs of its own, like a machine of its own).
+pub(crate) fn restrict_to_cpus(cpus: &[usize]) -> std::io::Result<()> {
+    // SAFETY: as in pin_to_cpu; CPU_SET is given indices below CPU_SETSIZE
+    // (checked by the caller's parser).
+    let rc = unsafe {
+        let mut set: libc::cpu_set_t = std::mem::zeroed();
+        for &c in cpus {
+            libc::CPU_SET(c, &mut set);
+        }
+        libc::sched_setaffinity(0, std::mem::size_of::<libc::cpu_set_t>(), &set)
+    };
+    if rc != 0 {
+        return Err(std::io::Error::last_os_error());
+    }
+    Ok(())
+}
+
+/// A CPU list as `taskset -c` takes it: `1`, `0-3`, `0,2,4-5`.
+pub(crate) fn parse_cpu_list(text: &str) -> Result<Vec<usize>, String> {
+    let max = libc::CPU_SETSIZE as usize;
+    let mut cpus = Vec::new();
+    for item in text.split(',').map(str::trim) {
+        let num = |s: &str| {
+            s.trim()
+                .parse::<usize>()
+                .ok()
+                .filter(|&c| c < max)
+                .ok_or_else(|| format!("\"{s}\" in \"{text}\" is not a CPU number (0..{max})"))
+        };
+        let (lo, hi) = match item.split_once('-') {
+            Some((a, b)) => (num(a)?, num(b)?),
+            None => (num(item)?, num(item)?),
+        };
+        if lo > hi {
+            return Err(format!(
+                "\"{item}\" in \"{text}\": the range runs backwards"
+            ));
+        }
+        cpus.extend(lo..=hi);
+    }
+    cpus.sort_unstable();
+    cpus.dedup();
+    Ok(cpus)
 }
 
 /// Pins the calling thread to `cpu` (best effort: a failure is reported).
@@ -136,5 +201,24 @@ pub(crate) fn pin_to_cpu(cpu: usize, who: &str) {
             "fgrl {who}: could not pin to CPU {cpu}: {}",
             std::io::Error::last_os_error()
         );
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn cpu_lists_read_as_taskset_reads_them_and_bad_ones_are_named() {
+        assert_eq!(parse_cpu_list("1").unwrap(), vec![1]);
+        assert_eq!(parse_cpu_list("0,2,4-5").unwrap(), vec![0, 2, 4, 5]);
+        assert_eq!(
+            parse_cpu_list("3-1").unwrap_err(),
+            "\"3-1\" in \"3-1\": the range runs backwards"
+        );
+        assert!(parse_cpu_list("a").unwrap_err().contains("\"a\""));
+        assert!(parse_cpu_list("0,").is_err());
+        assert!(!allowed_cpus().is_empty());
+        assert!(allowed_cpus().contains(&lane_cpu(0)));
     }
 }
