@@ -5,7 +5,9 @@
 //!
 //! * `cluster.throughput_ratio`: env steps per second of the cluster run over
 //!   the launched one's, both over generations 1.. (`metrics.csv`'s
-//!   `env_steps` and `wall_seconds`; generation 0 includes the start-up);
+//!   `env_steps` and `wall_seconds`; generation 0 includes the start-up),
+//!   and the two rates (`cluster.cluster_steps_per_s`,
+//!   `cluster.launch_steps_per_s`: which side a pair's noise is on);
 //! * `cluster.bytes_to_host_per_generation` / `cluster.bytes_to_trainer_per_generation`:
 //!   per host and training batch, from the trainer's `profile/cluster.jsonl`;
 //! * `cluster.params_to_host_p50_ms`, `…_p99_ms`, `cluster.returns_from_host_p50_ms`,
@@ -156,7 +158,10 @@ pub(crate) fn cluster_suite(opts: &ClusteringBench, log: &mut BenchLog) -> anyho
             cluster_run(opts.config, &sets, graph.slots, &dir)?;
         }
         let run = dir.join("run");
-        let ratio = steps_per_second(&run)? / steps_per_second(&launched)?;
+        let (theirs, ours) = (steps_per_second(&run)?, steps_per_second(&launched)?);
+        log.record("cluster.cluster_steps_per_s", theirs, "env steps per s");
+        log.record("cluster.launch_steps_per_s", ours, "env steps per s");
+        let ratio = theirs / ours;
         log.record(
             "cluster.throughput_ratio",
             ratio,
