@@ -158,10 +158,14 @@ pub(crate) fn cluster_suite(opts: &ClusteringBench, log: &mut BenchLog) -> anyho
             cluster_run(opts.config, &sets, graph.slots, &dir)?;
         }
         let run = dir.join("run");
-        let (theirs, ours) = (steps_per_second(&run)?, steps_per_second(&launched)?);
-        log.record("cluster.cluster_steps_per_s", theirs, "env steps per s");
-        log.record("cluster.launch_steps_per_s", ours, "env steps per s");
-        let ratio = theirs / ours;
+        let (cluster_rate, launch_rate) = (steps_per_second(&run)?, steps_per_second(&launched)?);
+        log.record(
+            "cluster.cluster_steps_per_s",
+            cluster_rate,
+            "env steps per s",
+        );
+        log.record("cluster.launch_steps_per_s", launch_rate, "env steps per s");
+        let ratio = cluster_rate / launch_rate;
         log.record(
             "cluster.throughput_ratio",
             ratio,

@@ -377,8 +377,9 @@ impl<R> Dispatcher<R> {
             // Whole rounds of the host's slots: every part is a batch of its
             // own to the host's policy, so one that ends with a partial
             // round leaves slots idle for an episode's length.
-            let rounds = (lead + want * eps).div_ceil(slots.max(1));
-            want = ((rounds * slots.max(1)).saturating_sub(lead) / eps).max(1);
+            let slots = slots.max(1);
+            let rounds = (lead + want * eps).div_ceil(slots);
+            want = ((rounds * slots).saturating_sub(lead) / eps).max(1);
         }
         let num_sets = want.min(remaining);
         let index = self.parts.len();

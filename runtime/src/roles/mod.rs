@@ -141,11 +141,14 @@ pub(crate) fn allowed_cpus() -> Vec<usize> {
     }
 }
 
-/// Restricts this process, and every thread and process it starts after
-/// the call, to `cpus` (a host given CPUs of its own, like a machine of its own).
+/// Restricts the calling thread, and every thread and process it starts
+/// after the call, to `cpus` (called first thing in a process: the whole
+/// process, e.g. a host given CPUs of its own, like a machine of its own).
 pub(crate) fn restrict_to_cpus(cpus: &[usize]) -> std::io::Result<()> {
-    // SAFETY: as in pin_to_cpu; CPU_SET is given indices below CPU_SETSIZE
-    // (checked by the caller's parser).
+    // SAFETY: cpu_set_t is plain data, zeroed is the empty set; CPU_SET is
+    // given indices below CPU_SETSIZE (lane_cpu's come from the affinity
+    // mask, parse_cpu_list checks the rest), and sched_setaffinity gets a
+    // pointer to the set and its size, pid 0 being this thread.
     let rc = unsafe {
         let mut set: libc::cpu_set_t = std::mem::zeroed();
         for &c in cpus {
@@ -189,18 +192,8 @@ pub(crate) fn parse_cpu_list(text: &str) -> Result<Vec<usize>, String> {
 
 /// Pins the calling thread to `cpu` (best effort: a failure is reported).
 pub(crate) fn pin_to_cpu(cpu: usize, who: &str) {
-    // SAFETY: cpu_set_t is plain data, zeroed is the empty set; CPU_SET and
-    // sched_setaffinity get a pointer to it and its size, pid 0 is this thread.
-    let rc = unsafe {
-        let mut set: libc::cpu_set_t = std::mem::zeroed();
-        libc::CPU_SET(cpu, &mut set);
-        libc::sched_setaffinity(0, std::mem::size_of::<libc::cpu_set_t>(), &set)
-    };
-    if rc != 0 {
-        tracing::warn!(
-            "fgrl {who}: could not pin to CPU {cpu}: {}",
-            std::io::Error::last_os_error()
-        );
+    if let Err(e) = restrict_to_cpus(&[cpu]) {
+        tracing::warn!("fgrl {who}: could not pin to CPU {cpu}: {e}");
     }
 }
 
