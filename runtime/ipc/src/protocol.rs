@@ -149,11 +149,14 @@ impl ParamsHeader {
             .map(|&n| n as usize)
             .sum()
     }
-    /// True when `other` is the same batch (a resend).
+    /// True when `other` is the same batch (a resend): the same trainer
+    /// session, generation and phase, and the same part of the generation
+    /// (its first set, [`Self::reserved`]).
     pub fn same_batch(&self, other: &ParamsHeader) -> bool {
         self.trainer_session == other.trainer_session
             && self.generation == other.generation
             && self.phase == other.phase
+            && self.reserved == other.reserved
     }
     /// Episode jobs in the batch (leading evaluation episodes included).
     pub fn num_jobs(&self) -> usize {

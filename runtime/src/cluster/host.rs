@@ -274,6 +274,22 @@ fn beat_thread(
     })
 }
 
+/// A part handed to the host's policy, waiting for its returns.
+struct Running {
+    ticket: u64,
+    trainer_session: u64,
+    batch: u64,
+    part: u32,
+    levels: usize,
+    part_sent_unix_ns: u64,
+    recv_unix_ns: u64,
+}
+
+/// How long the worker waits for returns before it looks for new parts
+/// again while parts run (a part that arrives meanwhile waits at most this
+/// long before the policy queues it).
+const RETURNS_POLL: Duration = Duration::from_millis(2);
+
 fn serve_loop(
     session: &Session,
     plan: &WorkerPlan,
@@ -287,8 +303,19 @@ fn serve_loop(
     let mut trainer: Option<u64> = None;
     let mut alone_since = Some(Instant::now());
     let mut cache: Option<RecipeCache> = None;
+    // The session the host's policy sees: one per join, so that the parts
+    // of one trainer queue behind each other there and a new join's parts
+    // replace whatever an earlier one left.
     let mut local_session = random_id();
     let mut joined_once = false;
+    let mut running: Vec<Running> = Vec::new();
+    let send_back = |back: ReturnsMsg| {
+        session
+            .put(wire::returns_key(run), wire::encode(&back))
+            .congestion_control(CongestionControl::Block)
+            .wait()
+            .map_err(|e| ClusterError::Net(format!("sending returns: {e}")))
+    };
     loop {
         if SignalHandler::termination_requested() {
             return Err(ClusterError::Stopped);
@@ -301,6 +328,7 @@ fn serve_loop(
                     if joined_once { " again" } else { "" }
                 );
                 trainer = Some(w.trainer_session);
+                local_session = random_id();
                 joined_once = true;
                 alone_since = None;
             } else if let Some(since) = alone_since.filter(|s| s.elapsed() > plan.rejoin_wait) {
@@ -311,7 +339,17 @@ fn serve_loop(
                 )));
             }
         }
-        match rx.recv_timeout(Duration::from_millis(250)) {
+        // New parts go to the policy at once, queued behind the running
+        // ones; with parts running, the returns are waited for instead.
+        let incoming = if running.is_empty() {
+            rx.recv_timeout(Duration::from_millis(250))
+        } else {
+            rx.try_recv().map_err(|e| match e {
+                mpsc::TryRecvError::Empty => mpsc::RecvTimeoutError::Timeout,
+                mpsc::TryRecvError::Disconnected => mpsc::RecvTimeoutError::Disconnected,
+            })
+        };
+        match incoming {
             Ok(Incoming::Bye) => {
                 eprintln!("fgrl host: the run is over");
                 return Ok(());
@@ -322,25 +360,37 @@ fn serve_loop(
                     alone_since = Some(Instant::now());
                 }
                 cache = None;
+                running.clear();
+                runner.abandon();
             }
             Ok(Incoming::Part(m, recv)) if Some(m.trainer_session) == trainer => {
-                local_session = local_session.wrapping_add(1);
-                let outcome = run_part(&m, &mut cache, runner, local_session)?;
-                let back = ReturnsMsg {
-                    host: me.host,
-                    trainer_session: m.trainer_session,
-                    batch: m.batch,
-                    part: m.part,
-                    outcome,
-                    part_sent_unix_ns: m.sent_unix_ns,
-                    recv_unix_ns: recv,
-                    sent_unix_ns: wire::unix_ns(),
-                };
-                session
-                    .put(wire::returns_key(run), wire::encode(&back))
-                    .congestion_control(CongestionControl::Block)
-                    .wait()
-                    .map_err(|e| ClusterError::Net(format!("sending returns: {e}")))?;
+                let held = running.iter().any(|r| {
+                    (r.trainer_session, r.batch, r.part) == (m.trainer_session, m.batch, m.part)
+                });
+                if !held {
+                    match start_part(&m, &mut cache, runner, local_session)? {
+                        Started::Running(ticket) => running.push(Running {
+                            ticket,
+                            trainer_session: m.trainer_session,
+                            batch: m.batch,
+                            part: m.part,
+                            levels: runner_levels(runner),
+                            part_sent_unix_ns: m.sent_unix_ns,
+                            recv_unix_ns: recv,
+                        }),
+                        Started::Refused(outcome) => send_back(ReturnsMsg {
+                            host: me.host,
+                            trainer_session: m.trainer_session,
+                            batch: m.batch,
+                            part: m.part,
+                            outcome,
+                            part_sent_unix_ns: m.sent_unix_ns,
+                            recv_unix_ns: recv,
+                            sent_unix_ns: wire::unix_ns(),
+                        })?,
+                    }
+                }
+                continue; // another part may be waiting
             }
             Ok(Incoming::Part(..)) => {} // of an earlier trainer process
             Err(mpsc::RecvTimeoutError::Timeout) => {}
@@ -348,7 +398,41 @@ fn serve_loop(
                 return Err(ClusterError::Net("the zenoh session closed".into()))
             }
         }
+        if running.is_empty() {
+            continue;
+        }
+        for (ticket, returns) in runner.poll(RETURNS_POLL)? {
+            let Some(k) = running.iter().position(|r| r.ticket == ticket) else {
+                continue;
+            };
+            let r = running.remove(k);
+            send_back(ReturnsMsg {
+                host: me.host,
+                trainer_session: r.trainer_session,
+                batch: r.batch,
+                part: r.part,
+                outcome: PartOutcome::Done(
+                    returns
+                        .iter()
+                        .map(|e| WireReturn {
+                            returns: e.returns[..r.levels].to_vec(),
+                            steps: e.steps,
+                            flags: e.flags,
+                            success: e.success,
+                            nmi: e.nmi,
+                        })
+                        .collect(),
+                ),
+                part_sent_unix_ns: r.part_sent_unix_ns,
+                recv_unix_ns: r.recv_unix_ns,
+                sent_unix_ns: wire::unix_ns(),
+            })?;
+        }
     }
+}
+
+fn runner_levels(runner: &IpcRunner) -> usize {
+    runner.batch_header(Phase::Train).num_levels as usize
 }
 
 /// The part's parameter sets (the leading evaluation's means first), from
@@ -399,18 +483,27 @@ fn rebuild(r: &SamplingRecipe) -> RecipeCache {
     }
 }
 
-/// Runs one part through the host's policy. Errors of the local processes
+/// What became of a part given to the host's policy.
+enum Started {
+    /// Queued there under this ticket.
+    Running(u64),
+    /// Its parameter sets could not be had: this outcome goes back at once.
+    Refused(PartOutcome),
+}
+
+/// Hands one part to the host's policy (every part is a batch of its own
+/// there, queued behind the parts it runs). Errors of the local processes
 /// that a restart of theirs fixes are the IPC runner's to ride out; one it
 /// gives up on ends the worker (its supervisor starts it again).
-fn run_part(
+fn start_part(
     m: &PartMsg,
     cache: &mut Option<RecipeCache>,
     runner: &mut IpcRunner,
     local_session: u64,
-) -> Result<PartOutcome, ClusterError> {
+) -> Result<Started, ClusterError> {
     let sets = match part_sets(m, cache) {
         Ok(s) => s,
-        Err(outcome) => return Ok(outcome),
+        Err(outcome) => return Ok(Started::Refused(outcome)),
     };
     let mut h: ParamsHeader = runner.batch_header(if m.eval { Phase::Eval } else { Phase::Train });
     h.generation = m.generation;
@@ -420,28 +513,13 @@ fn run_part(
     h.episodes_per_set = m.episodes_per_set;
     h.lead_eval_episodes = m.lead_eval;
     h.reserved = m.first_set;
-    // Every part is a batch of its own to the policy (same generation and phase).
     h.trainer_session = local_session;
     if h.payload_sets() != sets.len() {
-        return Ok(PartOutcome::Failed(format!(
+        return Ok(Started::Refused(PartOutcome::Failed(format!(
             "{} parameter sets for a part of {}",
             sets.len(),
             h.payload_sets()
-        )));
+        ))));
     }
-    let refs: Vec<&Vec<Vec<f32>>> = sets.iter().collect();
-    let levels = h.num_levels as usize;
-    let returns = runner.exchange(&mut h, &refs)?;
-    Ok(PartOutcome::Done(
-        returns
-            .iter()
-            .map(|r| WireReturn {
-                returns: r.returns[..levels].to_vec(),
-                steps: r.steps,
-                flags: r.flags,
-                success: r.success,
-                nmi: r.nmi,
-            })
-            .collect(),
-    ))
+    Ok(Started::Running(runner.submit(&mut h, sets)?))
 }

@@ -13,7 +13,7 @@ use fgrl_ipc::protocol::{
     check_peer, now_ns, random_id, returns_kind, EpisodeReturn, ParamsHeader, Phase, ReturnsHeader,
     MAX_LEVELS,
 };
-use fgrl_ipc::{IpcError, Receiver, RunNode, Sender, Waiter, Wake, LIVENESS_TICK};
+use fgrl_ipc::{IpcError, Receiver, RunNode, Sender, Waiter, LIVENESS_TICK};
 
 use super::RoleError;
 use crate::config::RunConfig;
@@ -39,6 +39,28 @@ pub struct IpcRunner {
     checkpoint_every: u64,
     session: u64,
     policy_wait: Duration,
+    /// Batches sent and not answered, oldest first.
+    in_flight: Vec<InFlight>,
+    /// Returns [`IpcRunner::exchange`] received for other tickets.
+    completed: Vec<(u64, Vec<EpisodeReturn>)>,
+    next_ticket: u64,
+    /// Since when no policy process is connected.
+    policy_missing: Option<Instant>,
+    /// The policy went away since the last (re)send.
+    policy_lost: bool,
+    last_reap: Instant,
+}
+
+/// A batch sent to the policy and not answered yet.
+struct InFlight {
+    ticket: u64,
+    header: ParamsHeader,
+    /// Its payload, for sending it again.
+    sets: Vec<Vec<Vec<f32>>>,
+    first_sent_ns: u64,
+    sent_at: Instant,
+    /// The policy session that acknowledged it.
+    acked_by: Option<u64>,
 }
 
 /// How long the trainer waits for the policy to acknowledge a batch before it sends it again.
@@ -75,6 +97,12 @@ impl IpcRunner {
             checkpoint_every: checkpoint_every.max(1),
             session: random_id(),
             policy_wait,
+            in_flight: Vec::new(),
+            completed: Vec::new(),
+            next_ticket: 0,
+            policy_missing: None,
+            policy_lost: false,
+            last_reap: Instant::now(),
         })
     }
 
@@ -91,11 +119,11 @@ impl IpcRunner {
         h
     }
 
-    fn send_batch(&self, sets: &[&Vec<Vec<f32>>], h: &mut ParamsHeader) -> Result<(), IpcError> {
+    fn send_batch(&self, sets: &[Vec<Vec<f32>>], h: &mut ParamsHeader) -> Result<(), IpcError> {
         let set_len = h.set_len();
         self.params_tx.send(sets.len() * set_len, |out| {
             let mut at = 0;
-            for level in sets.iter().copied().flatten() {
+            for level in sets.iter().flatten() {
                 out[at..at + level.len()].copy_from_slice(level);
                 at += level.len();
             }
@@ -175,46 +203,99 @@ impl IpcRunner {
         h: &mut ParamsHeader,
         sets: &[&Vec<Vec<f32>>],
     ) -> Result<Vec<EpisodeReturn>, IpcError> {
-        let sets = sets.to_vec();
+        let ticket = self.submit(h, sets.iter().map(|s| (*s).clone()).collect())?;
+        loop {
+            if let Some(k) = self.completed.iter().position(|(t, _)| *t == ticket) {
+                return Ok(self.completed.swap_remove(k).1);
+            }
+            let done = self.poll(LIVENESS_TICK)?;
+            self.completed.extend(done);
+        }
+    }
+
+    /// Sends the batch `h` with the parameter sets `sets` to the policy
+    /// without waiting for it: its returns come from [`Self::poll`] under
+    /// the ticket returned. The policy queues batches of this runner behind
+    /// the one it runs (a worker host of `fgrl cluster` keeps the next part
+    /// of a generation there, so that its slots never wait for it).
+    pub(crate) fn submit(
+        &mut self,
+        h: &mut ParamsHeader,
+        sets: Vec<Vec<Vec<f32>>>,
+    ) -> Result<u64, IpcError> {
         self.send_batch(&sets, h)?;
-        let first_sent_ns = h.sent_ns;
-        let mut sent_at = Instant::now();
-        let mut acked_by: Option<u64> = None;
-        let mut policy_missing: Option<Instant> = None;
-        let mut policy_lost = false;
+        self.next_ticket += 1;
+        self.in_flight.push(InFlight {
+            ticket: self.next_ticket,
+            header: *h,
+            sets,
+            first_sent_ns: h.sent_ns,
+            sent_at: Instant::now(),
+            acked_by: None,
+        });
+        Ok(self.next_ticket)
+    }
+
+    /// Forgets the batches in flight (their trainer went away): returns of
+    /// theirs that still come are ignored.
+    pub(crate) fn abandon(&mut self) {
+        self.in_flight.clear();
+        self.completed.clear();
+    }
+
+    /// Waits up to `timeout` for returns of the batches in flight: those
+    /// that came (ticket, returns in job order with their tags checked),
+    /// possibly none. Sends a batch again when the policy has not
+    /// acknowledged it within [`ACK_TIMEOUT`] or a restarted policy says
+    /// hello; an error when no policy process is there for longer than the
+    /// run allows.
+    pub(crate) fn poll(
+        &mut self,
+        timeout: Duration,
+    ) -> Result<Vec<(u64, Vec<EpisodeReturn>)>, IpcError> {
+        let deadline = Instant::now() + timeout;
+        let mut done = Vec::new();
         loop {
             while let Some(sample) = self.returns_rx.try_receive()? {
                 let recv_ns = now_ns();
                 let rh = *sample.user_header();
                 check_peer(self.returns_rx.channel(), rh.version, rh.fingerprint)
                     .map_err(IpcError::Protocol)?;
-                let ours = rh.trainer_session == h.trainer_session
-                    && rh.generation == h.generation
-                    && rh.phase == h.phase;
+                let names = |h: &ParamsHeader| {
+                    rh.trainer_session == h.trainer_session
+                        && rh.generation == h.generation
+                        && rh.phase == h.phase
+                };
                 if rh.kind == returns_kind::HELLO {
-                    if rh.has_batch != 0 && ours {
-                        acked_by = Some(rh.policy_session);
-                    } else if acked_by.is_some_and(|p| p != rh.policy_session) {
-                        tracing::warn!(
-                            event = "resent",
-                            why = "policy_restarted",
-                            generation = h.generation,
-                            "fgrl trainer: the policy process was restarted; sending generation {} again",
-                            h.generation
-                        );
-                        self.send_batch(&sets, h)?;
-                        sent_at = Instant::now();
-                        acked_by = None;
+                    let mut resend = Vec::new();
+                    for (k, f) in self.in_flight.iter_mut().enumerate() {
+                        if rh.has_batch != 0 && names(&f.header) {
+                            f.acked_by = Some(rh.policy_session);
+                        } else if f.acked_by.is_some_and(|p| p != rh.policy_session) {
+                            resend.push(k);
+                        }
+                    }
+                    for k in resend {
+                        self.resend(k, "policy_restarted")?;
                     }
                     continue;
                 }
-                if !ours {
-                    continue; // returns of a batch of an earlier trainer process
-                }
+                let first_tag = sample.payload().first().map(|r| r.tag);
+                let Some(k) = self
+                    .in_flight
+                    .iter()
+                    .position(|f| names(&f.header) && first_tag == Some(f.header.job(0).tag))
+                else {
+                    // Returns of a batch of an earlier trainer process, or a
+                    // second copy of one (run again by a restarted policy).
+                    continue;
+                };
+                let f = self.in_flight.remove(k);
+                let h = f.header;
                 let g = h.generation;
                 self.prof
                     .record(Hop::ReturnsToTrainer, rh.sent_ns, recv_ns, 0, g);
-                self.prof.record(Hop::Batch, first_sent_ns, recv_ns, 0, g);
+                self.prof.record(Hop::Batch, f.first_sent_ns, recv_ns, 0, g);
                 if rh.num_episodes as usize != h.num_jobs()
                     || sample.payload().len() != h.num_jobs()
                 {
@@ -226,7 +307,7 @@ impl IpcRunner {
                         h.num_jobs()
                     )));
                 }
-                return sample
+                let returns = sample
                     .payload()
                     .iter()
                     .enumerate()
@@ -240,44 +321,44 @@ impl IpcRunner {
                         }
                         Ok(*r)
                     })
+                    .collect::<Result<Vec<_>, _>>()?;
+                done.push((f.ticket, returns));
+            }
+            if !done.is_empty() {
+                return Ok(done);
+            }
+            if self.params_tx.connected() {
+                let late: Vec<usize> = (0..self.in_flight.len())
+                    .filter(|&k| {
+                        let f = &self.in_flight[k];
+                        f.acked_by.is_none() && f.sent_at.elapsed() > ACK_TIMEOUT
+                    })
                     .collect();
-            }
-            if acked_by.is_none() && sent_at.elapsed() > ACK_TIMEOUT && self.params_tx.connected() {
-                if std::mem::take(&mut policy_lost) {
-                    tracing::warn!(
-                        event = "resent",
-                        why = "policy_restarted",
-                        generation = h.generation,
-                        "fgrl trainer: the policy process was restarted; sending generation {} again",
-                        h.generation
-                    );
-                } else {
-                    tracing::warn!(
-                        event = "resent",
-                        why = "no_ack",
-                        generation = h.generation,
-                        "fgrl trainer: no policy process acknowledged generation {} within {:.0} s; sending generation {} again",
-                        h.generation,
-                        ACK_TIMEOUT.as_secs_f64(),
-                        h.generation
-                    );
+                let lost = !late.is_empty() && std::mem::take(&mut self.policy_lost);
+                for k in late {
+                    self.resend(k, if lost { "policy_restarted" } else { "no_ack" })?;
                 }
-                self.send_batch(&sets, h)?;
-                sent_at = Instant::now();
             }
-            if self
-                .waiter
-                .wait(&[self.returns_rx.listener()], LIVENESS_TICK)?
-                == Wake::Tick
-            {
+            let now = Instant::now();
+            if now >= deadline {
+                return Ok(done);
+            }
+            self.waiter.wait(
+                &[self.returns_rx.listener()],
+                (deadline - now).min(LIVENESS_TICK),
+            )?;
+            if self.last_reap.elapsed() >= LIVENESS_TICK {
+                self.last_reap = Instant::now();
                 // A killed policy's ports linger until its node is removed.
                 self.node.reap_dead()?;
                 if self.params_tx.connected() {
-                    policy_missing = None;
+                    self.policy_missing = None;
                 } else {
-                    acked_by = None;
-                    policy_lost = true;
-                    let t = *policy_missing.get_or_insert_with(Instant::now);
+                    for f in &mut self.in_flight {
+                        f.acked_by = None;
+                    }
+                    self.policy_lost = true;
+                    let t = *self.policy_missing.get_or_insert_with(Instant::now);
                     if t.elapsed() > self.policy_wait {
                         return Err(IpcError::PeerGone(format!(
                             "no policy process for {:.0} s (processes.trainer.policy_wait)",
@@ -287,6 +368,35 @@ impl IpcRunner {
                 }
             }
         }
+    }
+
+    /// Sends batch `k` in flight again (`why`: for the log).
+    fn resend(&mut self, k: usize, why: &'static str) -> Result<(), IpcError> {
+        let mut h = self.in_flight[k].header;
+        let g = h.generation;
+        match why {
+            "no_ack" => tracing::warn!(
+                event = "resent",
+                why,
+                generation = g,
+                "fgrl trainer: no policy process acknowledged generation {g} within {:.0} s; sending generation {g} again",
+                ACK_TIMEOUT.as_secs_f64(),
+            ),
+            _ => tracing::warn!(
+                event = "resent",
+                why,
+                generation = g,
+                "fgrl trainer: the policy process was restarted; sending generation {g} again",
+            ),
+        }
+        let sets = std::mem::take(&mut self.in_flight[k].sets);
+        let r = self.send_batch(&sets, &mut h);
+        let f = &mut self.in_flight[k];
+        f.sets = sets;
+        f.header = h;
+        f.sent_at = Instant::now();
+        f.acked_by = None;
+        r
     }
 
     /// Tells the policy (and through it every simulator) that the run is over.

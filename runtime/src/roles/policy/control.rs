@@ -91,8 +91,10 @@ pub(super) fn control_loop(
             while control_rx.try_receive()?.is_some() {}
         }
         liveness(ctx, &ports)?;
-        // A finished batch goes back to the trainer, in job order.
-        if let Some(f) = ctx.lock().sched.take_finished() {
+        // A finished batch goes back to the trainer, in job order (each
+        // batch in hand that is done: a worker host queues several).
+        let finished = ctx.lock().sched.take_finished();
+        if let Some(f) = finished {
             let n = f.results.len();
             ports.returns_tx.send(n, |out| {
                 out.copy_from_slice(&f.results);

@@ -4,18 +4,19 @@
 //! observation batches.
 
 use std::sync::atomic::{AtomicBool, Ordering};
-use std::sync::Arc;
 
 use fgrl_ipc::profiler::Hop;
 use fgrl_ipc::protocol::{
     check_peer, control, first_non_finite, flags, now_ns, slot_kind, ActHeader, EpisodeReturn,
-    EpisodeTag, ObsHeader, ParamsHeader, SlotReport, MAX_LEVELS,
+    EpisodeTag, ObsHeader, SlotReport, MAX_LEVELS,
 };
 use fgrl_ipc::LIVENESS_TICK;
 use fgrl_ipc::{self as ipc, channels, IpcError, Ports, Receiver, RunNode, Sender, Waiter};
 use fgrl_policy::{Policy, RewardConfig};
 
-use super::scheduler::{act_header, params_in, Arrival, LaneSlots, LinkInfo, SlotNext};
+use super::scheduler::{
+    act_header, kept_of, params_in, Arrival, KeptWork, KeptWorks, LaneSlots, LinkInfo, SlotNext,
+};
 use super::PolicyCtx;
 use crate::roles::{lane_cpu, pin_to_cpu, RoleError};
 use crate::rollout::{EpisodeCursor, Next};
@@ -91,8 +92,9 @@ impl LinkBatch {
     }
 
     /// One observation batch: every slot's episode advanced on its report
-    /// and observations (row `k` of `obs`, `obs_len` values), its actions
-    /// into `acts` and what it did into `nexts`.
+    /// and observations (row `k` of `obs`, `obs_len` values), with the
+    /// parameters of its job's batch (in `kept`), its actions into `acts`
+    /// and what it did into `nexts`.
     #[allow(clippy::too_many_arguments)]
     pub(super) fn compute(
         &mut self,
@@ -102,8 +104,7 @@ impl LinkBatch {
         reports: &[SlotReport],
         obs: &[f32],
         obs_len: usize,
-        header: &ParamsHeader,
-        params: &[f32],
+        kept: &[KeptWork],
     ) {
         let act_len = self.acts.len() / self.runs.len().max(1);
         self.acts.fill(0.0);
@@ -117,7 +118,8 @@ impl LinkBatch {
             let slot = self.jobs.slots[k];
             let p = slot
                 .job
-                .map_or([&[][..]; MAX_LEVELS], |j| params_in(header, params, j));
+                .and_then(|j| kept_of(kept, j).map(|w| params_in(&w.header, &w.params, j.index)))
+                .unwrap_or([&[][..]; MAX_LEVELS]);
             *next = advance(
                 run,
                 policy,
@@ -132,9 +134,6 @@ impl LinkBatch {
     }
 }
 
-/// The batch a link's jobs belong to, kept from when they were handed out.
-type KeptWork = Option<(ParamsHeader, Arc<Vec<f32>>)>;
-
 /// The lane's side of a link: its ports and its batches.
 struct LaneLink {
     nonce: u64,
@@ -145,10 +144,10 @@ struct LaneLink {
     step: u64,
     /// Its all-idle first batch arrived.
     ready: bool,
-    /// The batch of its jobs: its observation batches are computed without
-    /// the lock ([`Scheduler::batch_done`](super::scheduler::Scheduler::batch_done)
-    /// checks it is still the one in hand).
-    work: KeptWork,
+    /// The batches of its jobs: its observation batches are computed
+    /// without the lock ([`Scheduler::batch_done`](super::scheduler::Scheduler::batch_done)
+    /// checks they are still in hand).
+    work: KeptWorks,
     /// Commands handed out under the lock, sent once it is released.
     pending: Option<ActHeader>,
 }
@@ -177,7 +176,7 @@ impl LaneLink {
             batch: LinkBatch::new(policy, n, act_len, epoch),
             step: 0,
             ready: false,
-            work: None,
+            work: KeptWorks::with_capacity(2),
             pending: None,
         })
     }
@@ -323,7 +322,6 @@ fn sync_links(
         sched.link_opened(info.nonce, result, ctx.now());
         ctx.opened.notify_all();
     }
-    let work = sched.lane_work();
     sched.commands_for_idle(lane, ctx.act_len, ctx.now(), |nonce, h, jobs| {
         let Some(l) = links.iter_mut().find(|l| l.nonce == nonce) else {
             return;
@@ -331,9 +329,11 @@ fn sync_links(
         for ((slot, &cmd), &job) in l.batch.jobs.slots.iter_mut().zip(&h.slots).zip(jobs) {
             slot.set(cmd, job);
         }
-        l.work.clone_from(&work);
         l.pending = Some(h);
     });
+    for l in links.iter_mut().filter(|l| l.pending.is_some()) {
+        sched.keep_works(&l.batch.jobs.slots, &mut l.work);
+    }
     Ok(true)
 }
 
@@ -367,31 +367,26 @@ fn serve_link(ctx: &PolicyCtx<'_>, lane: usize, link: &mut LaneLink) -> Result<S
                 h.num_slots, h.obs_len
             ));
         }
-        // The batch: the one kept with the link's jobs, else (its first
+        // The batches: those kept with the link's jobs, else (its first
         // batch, or none kept) asked for under the lock.
-        let (header, params) = match (&link.work, link.ready) {
-            (Some((header, params)), true) => (*header, Arc::clone(params)),
-            _ => {
-                let mut sh = ctx.lock();
-                link.batch.jobs.follow(sh.sched.epoch());
-                match sh.sched.obs_arrived(nonce) {
-                    Arrival::Gone => {
-                        served.resync = true;
-                        return Ok(served);
-                    }
-                    Arrival::Ready => {
-                        link.ready = true;
-                        continue;
-                    }
-                    Arrival::NoWork => continue,
-                    Arrival::Work { header, params } => {
-                        link.work = Some((header, Arc::clone(&params)));
-                        (header, params)
-                    }
+        if !link.ready || link.work.is_empty() {
+            let mut sh = ctx.lock();
+            link.batch.jobs.follow(sh.sched.epoch());
+            match sh.sched.obs_arrived(nonce) {
+                Arrival::Gone => {
+                    served.resync = true;
+                    return Ok(served);
                 }
+                Arrival::Ready => {
+                    link.ready = true;
+                    continue;
+                }
+                Arrival::NoWork => continue,
+                Arrival::Work => sh.sched.keep_works(&link.batch.jobs.slots, &mut link.work),
             }
-        };
-        let (generation, seat) = (header.generation, link.seat);
+        }
+        let generation = link.work.first().map_or(0, |w| w.header.generation);
+        let seat = link.seat;
         ctx.record_lane(
             lane,
             Hop::SimToPolicy,
@@ -425,20 +420,24 @@ fn serve_link(ctx: &PolicyCtx<'_>, lane: usize, link: &mut LaneLink) -> Result<S
             &reports[..n],
             sample.payload(),
             obs_len,
-            &header,
-            &params,
+            &link.work,
         );
-        // Record finished episodes, hand out the next jobs (in slot order).
+        // Record finished episodes, hand out the next jobs (in slot order),
+        // keep the batches they belong to.
         let b = &mut link.batch;
-        let done = ctx.lock().sched.batch_done(
-            nonce,
-            &header,
-            b.jobs.epoch,
-            &b.nexts,
-            &mut b.jobs.slots,
-            &mut cmds.slots[..n],
-            ctx.now(),
-        );
+        let done = {
+            let mut sh = ctx.lock();
+            let done = sh.sched.batch_done(
+                nonce,
+                b.jobs.epoch,
+                &b.nexts,
+                &mut b.jobs.slots,
+                &mut cmds.slots[..n],
+                ctx.now(),
+            );
+            sh.sched.keep_works(&b.jobs.slots, &mut link.work);
+            done
+        };
         let done_ns = now_ns();
         ctx.record_lane(lane, Hop::PolicyCompute, recv_ns, done_ns, seat, generation);
         if done.continuing {
@@ -533,9 +532,10 @@ mod tests {
         Policy::new(&config, spec, Some(h)).unwrap()
     }
 
-    /// A lane's batches in steady state, kept work and all: the episodes'
-    /// steps and ends, the scheduler's bookkeeping and the next jobs handed
-    /// out allocate nothing, once the first batches have sized the buffers.
+    /// A lane's batches in steady state, kept works and all: the episodes'
+    /// steps and ends, the scheduler's bookkeeping, the next jobs handed
+    /// out and the batches kept for them allocate nothing, once the first
+    /// batches have sized the buffers.
     #[test]
     fn a_lane_batch_allocates_nothing() {
         let spec = spec();
@@ -586,7 +586,9 @@ mod tests {
                 };
             }
         });
-        let (kept, params) = s.lane_work().unwrap();
+        let mut kept = KeptWorks::with_capacity(2);
+        s.keep_works(&batch.jobs.slots, &mut kept);
+        assert_eq!(kept.len(), 1);
         let obs: Vec<f32> = (0..slots * obs_len)
             .map(|i| (i as f32 * 0.37).sin())
             .collect();
@@ -596,7 +598,7 @@ mod tests {
         // a step, with episodes of 5 steps (the spec's `max_steps`).
         let mut steps = [0u32; 3];
         let mut one_batch = |s: &mut Scheduler, batch: &mut LinkBatch| -> bool {
-            batch.compute(&policy, &reward, 2, &reports, &obs, obs_len, &kept, &params);
+            batch.compute(&policy, &reward, 2, &reports, &obs, obs_len, &kept);
             episodes += batch
                 .nexts
                 .iter()
@@ -604,13 +606,13 @@ mod tests {
                 .count();
             let done = s.batch_done(
                 link.nonce,
-                &kept,
                 batch.jobs.epoch,
                 &batch.nexts,
                 &mut batch.jobs.slots,
                 &mut cmds,
                 Duration::ZERO,
             );
+            s.keep_works(&batch.jobs.slots, &mut kept);
             for (k, c) in cmds.iter().enumerate() {
                 steps[k] = if c.kind == slot_kind::RESET {
                     0

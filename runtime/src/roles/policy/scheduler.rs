@@ -1,7 +1,9 @@
 //! The policy process's scheduler, as a state machine without I/O.
 //!
-//! It knows the batch in hand (the trainer's parameter sets and which of its
-//! episode jobs are done), the simulator links (seat, slots, which job each
+//! It knows the batches in hand (the trainer's parameter sets and which of
+//! their episode jobs are done: usually one; a worker host of `fgrl cluster`
+//! queues the next part of a generation behind the one running, so that the
+//! slots freed by its last episodes take the next part's at once), the simulator links (seat, slots, which job each
 //! slot runs, whether an action batch is out and since when) and the rules:
 //! who may join and on which seat, how jobs are spread over free links,
 //! which jobs run again when a link is lost, when a link has timed out,
@@ -56,19 +58,29 @@ impl RunRules {
     }
 }
 
-/// One job of a lane's slot: which job of the batch it runs and the tag its
-/// simulator echoes.
+/// A job of one of the batches in hand: the batch (its id, unique for the
+/// process's life) and the job's index in it.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub(crate) struct JobRef {
+    /// The batch's id ([`KeptWork::id`]).
+    pub work: u64,
+    /// The job's index in its batch.
+    pub index: usize,
+}
+
+/// One job of a lane's slot: which job of which batch it runs and the tag
+/// its simulator echoes.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
 pub(crate) struct SlotJob {
-    /// The job index in the batch, `None` when the slot is idle.
-    pub job: Option<usize>,
+    /// The job, `None` when the slot is idle.
+    pub job: Option<JobRef>,
     /// The tag of its episode (set with its reset).
     pub tag: EpisodeTag,
 }
 
 impl SlotJob {
     /// Takes the job recorded for the slot and, with a reset, its tag.
-    pub fn set(&mut self, cmd: SlotCommand, job: Option<usize>) {
+    pub fn set(&mut self, cmd: SlotCommand, job: Option<JobRef>) {
         self.job = job;
         if cmd.kind == slot_kind::RESET {
             self.tag = cmd.tag;
@@ -139,8 +151,35 @@ pub(crate) enum SlotNext {
     Finished(EpisodeReturn),
 }
 
-/// The batch in hand.
+/// A batch a lane keeps beside its slots' jobs, so that it computes their
+/// actions without the lock ([`Scheduler::keep_works`]).
+#[derive(Clone, Debug)]
+pub(crate) struct KeptWork {
+    /// The batch's id in this process.
+    pub id: u64,
+    /// Its header.
+    pub header: ParamsHeader,
+    /// Its parameter sets.
+    pub params: Arc<Vec<f32>>,
+}
+
+/// The batches of a link's jobs (one, or two while a part's last episodes
+/// and the next part's first run side by side).
+pub(crate) type KeptWorks = Vec<KeptWork>;
+
+/// The kept batch of `job`, if the lane has it.
+pub(crate) fn kept_of(kept: &[KeptWork], job: JobRef) -> Option<&KeptWork> {
+    kept.iter().find(|k| k.id == job.work)
+}
+
+/// Batches the policy finished recently, remembered so that a resend of
+/// one is known as a duplicate.
+const RECENT_DONE: usize = 16;
+
+/// A batch in hand.
 struct Work {
+    /// Unique for the process's life (slots name their batch by it).
+    id: u64,
     header: ParamsHeader,
     /// Shared with the lanes, which compute without holding the lock.
     params: Arc<Vec<f32>>,
@@ -187,12 +226,15 @@ impl Work {
     }
 
     /// Hands the next job to a slot (`job` is its record): its reset command.
-    fn assign(&mut self, job: &mut Option<usize>) -> SlotCommand {
+    fn assign(&mut self, job: &mut Option<JobRef>) -> SlotCommand {
         let Some(j) = self.take_job() else {
             *job = None;
             return SlotCommand::default();
         };
-        *job = Some(j);
+        *job = Some(JobRef {
+            work: self.id,
+            index: j,
+        });
         let spec = self.header.job(j);
         SlotCommand {
             kind: slot_kind::RESET,
@@ -207,6 +249,22 @@ impl Work {
     }
 }
 
+/// Hands a slot the next job of the first batch in hand (in arrival order)
+/// that has one: its reset command; idle when none has.
+fn assign_next(works: &mut [Work], job: &mut Option<JobRef>) -> SlotCommand {
+    match works.iter_mut().find(|w| w.queued()) {
+        Some(w) => w.assign(job),
+        None => {
+            *job = None;
+            SlotCommand::default()
+        }
+    }
+}
+
+fn work_of(works: &mut [Work], job: JobRef) -> Option<&mut Work> {
+    works.iter_mut().find(|w| w.id == job.work)
+}
+
 /// One simulator session as the whole policy sees it.
 struct Link {
     info: LinkInfo,
@@ -215,7 +273,7 @@ struct Link {
     name: String,
     reply: JoinReply,
     /// The job of each slot (a mirror of the lane's slots, for requeueing).
-    jobs: Vec<Option<usize>>,
+    jobs: Vec<Option<JobRef>>,
     /// The simulator's all-idle first batch arrived.
     ready: bool,
     /// An action batch is out (or, before `ready`, the first batch is awaited).
@@ -226,7 +284,7 @@ struct Link {
     /// Set when the link was found broken; dropped at the next liveness check.
     lost: Option<String>,
     /// With `lost`: the job whose episode sent a non-finite value.
-    non_finite_job: Option<usize>,
+    non_finite_job: Option<JobRef>,
 }
 
 /// What a lane needs to open a link's ports.
@@ -282,7 +340,7 @@ pub(crate) struct Lost {
     /// value, that the launcher manages and restarts).
     pub kill: bool,
     /// The job whose episode sent a non-finite value, if that was why.
-    pub non_finite_job: Option<usize>,
+    pub non_finite_job: Option<JobRef>,
 }
 
 /// What a parameter batch does.
@@ -290,11 +348,13 @@ pub(crate) struct Lost {
 pub(crate) enum Params {
     /// The run is over: every lane tells its simulators to stop.
     Shutdown,
-    /// The batch in hand or the last one done again (the trainer repeats a
+    /// A batch in hand or one done lately again (the trainer repeats a
     /// batch until it hears that it arrived): nothing to do.
     Duplicate,
-    /// A new batch: say hello naming it, wake the lanes. `replaced` is the
-    /// generation of the batch it replaced (a restarted trainer's batch).
+    /// A new batch: say hello naming it, wake the lanes. It queues behind
+    /// the batches in hand of the same trainer session; a batch of another
+    /// session (a restarted trainer's) replaces them, and `replaced` is the
+    /// generation of the first one dropped.
     Accepted {
         /// The generation of the batch dropped for this one.
         replaced: Option<u64>,
@@ -309,13 +369,9 @@ pub(crate) enum Arrival {
     Ready,
     /// No batch in hand: nothing to compute.
     NoWork,
-    /// Compute the actions for this batch.
-    Work {
-        /// The batch's header.
-        header: ParamsHeader,
-        /// Its parameter sets.
-        params: Arc<Vec<f32>>,
-    },
+    /// Compute the actions, with the batches the lane keeps (brought up to
+    /// date with the link's jobs).
+    Work,
 }
 
 /// The outcome of a link's step ([`Scheduler::batch_done`]).
@@ -340,6 +396,7 @@ pub(crate) struct Liveness {
 }
 
 /// A finished batch: its returns go to the trainer, in job order.
+#[derive(Debug)]
 pub(crate) struct Finished {
     /// The batch's header.
     pub header: ParamsHeader,
@@ -350,12 +407,16 @@ pub(crate) struct Finished {
 /// The scheduler of the policy process.
 pub(crate) struct Scheduler {
     rules: RunRules,
-    work: Option<Work>,
+    /// The batches in hand, in arrival order (jobs go out in this order).
+    works: Vec<Work>,
+    /// The id the next batch gets.
+    next_work: u64,
     links: Vec<Link>,
-    /// Bumped when a batch is replaced: lanes forget their slots' jobs.
+    /// Bumped when batches are replaced: lanes forget their slots' jobs.
     epoch: u64,
     shutdown: bool,
-    last_done: Option<ParamsHeader>,
+    /// The last [`RECENT_DONE`] batches finished, newest last.
+    recent_done: std::collections::VecDeque<ParamsHeader>,
     last_check: Duration,
     last_served: Duration,
 }
@@ -392,11 +453,12 @@ impl Scheduler {
     pub fn new(rules: RunRules, now: Duration) -> Self {
         Scheduler {
             rules,
-            work: None,
+            works: Vec::new(),
+            next_work: 1,
             links: Vec::new(),
             epoch: 0,
             shutdown: false,
-            last_done: None,
+            recent_done: std::collections::VecDeque::with_capacity(RECENT_DONE),
             last_check: now,
             last_served: now,
         }
@@ -412,18 +474,32 @@ impl Scheduler {
         self.shutdown
     }
 
-    /// The header of the batch in hand.
+    /// The header of the newest batch in hand.
     pub fn batch(&self) -> Option<&ParamsHeader> {
-        self.work.as_ref().map(|w| &w.header)
+        self.works.last().map(|w| &w.header)
     }
 
-    /// The batch in hand with its parameter sets, for a lane to keep beside
-    /// the jobs it was handed: its next observation batches are computed
-    /// without asking again ([`Scheduler::batch_done`] checks the batch).
-    pub(crate) fn lane_work(&self) -> Option<(ParamsHeader, Arc<Vec<f32>>)> {
-        self.work
-            .as_ref()
-            .map(|w| (w.header, Arc::clone(&w.params)))
+    /// Brings the batches a lane keeps beside a link's jobs up to date with
+    /// `slots`: every batch a slot's job belongs to is kept, the others are
+    /// let go. Its next observation batches are then computed without the
+    /// lock ([`Scheduler::batch_done`] checks each slot's batch is still in
+    /// hand). Allocates only when a link first holds more batches than ever.
+    pub(crate) fn keep_works(&self, slots: &[SlotJob], kept: &mut KeptWorks) {
+        let wanted = |id: u64| slots.iter().any(|s| s.job.is_some_and(|j| j.work == id));
+        kept.retain(|k| wanted(k.id));
+        for s in slots {
+            let Some(j) = s.job else { continue };
+            if kept_of(kept, j).is_some() {
+                continue;
+            }
+            if let Some(w) = self.works.iter().find(|w| w.id == j.work) {
+                kept.push(KeptWork {
+                    id: w.id,
+                    header: w.header,
+                    params: Arc::clone(&w.params),
+                });
+            }
+        }
     }
 
     /// True while link `nonce` exists.
@@ -579,7 +655,7 @@ impl Scheduler {
 
     /// [`Scheduler::link_lost`] for a non-finite value in the episode of
     /// `job`: the simulator is killed when managed, and the job counts a strike.
-    pub(crate) fn link_non_finite(&mut self, nonce: u64, reason: String, job: Option<usize>) {
+    pub(crate) fn link_non_finite(&mut self, nonce: u64, reason: String, job: Option<JobRef>) {
         if let Some(l) = self.link_mut(nonce) {
             if l.lost.is_none() {
                 l.lost = Some(reason);
@@ -592,9 +668,9 @@ impl Scheduler {
     fn drop_link(&mut self, k: usize, reason: &str, kill: bool) -> Lost {
         let link = self.links.remove(k);
         let mut requeued = 0;
-        if let Some(w) = self.work.as_mut() {
-            for j in link.jobs.iter().flatten() {
-                w.requeue(*j);
+        for j in link.jobs.iter().flatten() {
+            if let Some(w) = work_of(&mut self.works, *j) {
+                w.requeue(j.index);
                 requeued += 1;
             }
         }
@@ -623,8 +699,8 @@ impl Scheduler {
             None => return Err(format!("params: unknown phase {}", h.phase)),
             _ => {}
         }
-        if self.work.as_ref().is_some_and(|w| w.header.same_batch(h))
-            || self.last_done.is_some_and(|d| d.same_batch(h))
+        if self.works.iter().any(|w| w.header.same_batch(h))
+            || self.recent_done.iter().any(|d| d.same_batch(h))
         {
             return Ok(Params::Duplicate);
         }
@@ -646,16 +722,25 @@ impl Scheduler {
                 h.set_len()
             ));
         }
-        let replaced = self.work.take().map(|old| {
-            // A restarted trainer sends its own batch: the old one is dropped
-            // (reports of its episodes still on the way are ignored).
+        let stale = self
+            .works
+            .first()
+            .is_some_and(|w| w.header.trainer_session != h.trainer_session);
+        let replaced = stale.then(|| {
+            // A restarted trainer sends its own batch: the old ones are
+            // dropped (reports of their episodes still on the way are ignored).
             self.epoch += 1;
             for l in &mut self.links {
                 l.jobs.fill(None);
             }
-            old.header.generation
+            let first = self.works[0].header.generation;
+            self.works.clear();
+            first
         });
-        self.work = Some(Work {
+        let id = self.next_work;
+        self.next_work += 1;
+        self.works.push(Work {
+            id,
             header: *h,
             params: Arc::new(payload.to_vec()),
             next_job: 0,
@@ -667,13 +752,14 @@ impl Scheduler {
         Ok(Params::Accepted { replaced })
     }
 
-    /// The finished batch, if the one in hand is done.
+    /// A finished batch, if one in hand is done (the oldest first).
     pub(crate) fn take_finished(&mut self) -> Option<Finished> {
-        if !self.work.as_ref().is_some_and(Work::finished) {
-            return None;
+        let k = self.works.iter().position(Work::finished)?;
+        let w = self.works.remove(k);
+        if self.recent_done.len() == RECENT_DONE {
+            self.recent_done.pop_front();
         }
-        let w = self.work.take()?;
-        self.last_done = Some(w.header);
+        self.recent_done.push_back(w.header);
         Some(Finished {
             header: w.header,
             results: w
@@ -740,7 +826,7 @@ impl Scheduler {
             }
         }
         out.lost.reverse();
-        if self.links.iter().any(|l| l.ready) || self.work.is_none() {
+        if self.links.iter().any(|l| l.ready) || self.works.is_empty() {
             self.last_served = now;
         } else if let Some(w) = self
             .rules
@@ -756,20 +842,21 @@ impl Scheduler {
                 r.external_seats
             ));
         }
-        out.idle = self.work.is_none();
+        out.idle = self.works.is_empty();
         Ok(out)
     }
 
     /// Counts a strike against the job of a link dropped for a non-finite
     /// value; the message that stops the run at [`NON_FINITE_STRIKES`].
     fn strike(&mut self, gone: &Lost, reason: &str) -> Option<String> {
-        let (j, w) = (gone.non_finite_job?, self.work.as_mut()?);
-        let n = w.non_finite.get_mut(j)?;
+        let j = gone.non_finite_job?;
+        let w = work_of(&mut self.works, j)?;
+        let n = w.non_finite.get_mut(j.index)?;
         *n += 1;
         if *n < NON_FINITE_STRIKES {
             return None;
         }
-        let tag = w.header.job(j).tag;
+        let tag = w.header.job(j.index).tag;
         Some(format!(
             "episode {} of parameter set {} (generation {}, phase {}) sent non-finite values on {n} simulators in a row (last: seat {}: {reason}): the task itself produces them at this episode's seed; the run was stopped",
             tag.episode, tag.set, tag.generation, tag.phase, gone.seat
@@ -788,30 +875,31 @@ impl Scheduler {
         lane: usize,
         act_len: usize,
         now: Duration,
-        mut send: impl FnMut(u64, ActHeader, &[Option<usize>]),
+        mut send: impl FnMut(u64, ActHeader, &[Option<JobRef>]),
     ) {
-        let Some(w) = self.work.as_mut() else {
+        let remaining: usize = self.works.iter().map(Work::remaining).sum();
+        if remaining == 0 {
             return;
-        };
+        }
         let free = self
             .links
             .iter()
             .filter(|l| l.ready && !l.busy)
             .count()
             .max(1);
-        let quota = w.remaining().div_ceil(free);
+        let quota = remaining.div_ceil(free);
         for link in self
             .links
             .iter_mut()
             .filter(|l| l.info.lane == lane && l.ready && !l.busy)
         {
-            if !w.queued() {
+            if !self.works.iter().any(Work::queued) {
                 break;
             }
             let mut h = act_header(link.info.seat, 0, link.info.num_slots, act_len);
             for k in 0..link.info.num_slots {
                 h.slots[k] = if k < quota {
-                    w.assign(&mut link.jobs[k])
+                    assign_next(&mut self.works, &mut link.jobs[k])
                 } else {
                     link.jobs[k] = None;
                     SlotCommand::default()
@@ -834,40 +922,31 @@ impl Scheduler {
             link.ready = true;
             return Arrival::Ready;
         }
-        match self.work.as_ref() {
-            None => Arrival::NoWork,
-            Some(w) => Arrival::Work {
-                header: w.header,
-                params: Arc::clone(&w.params),
-            },
+        if self.works.is_empty() {
+            Arrival::NoWork
+        } else {
+            Arrival::Work
         }
     }
 
-    /// Link `nonce`'s actions for batch `header` (of `epoch`) are computed;
-    /// `nexts` says what each slot's episode did. Records finished episodes,
-    /// hands out the next jobs (in slot order) and writes each slot's
-    /// command into `cmds`; `slots` (the lane's) follow. A lane computing
-    /// with the batch it kept ([`Scheduler::lane_work`]) need not report the
-    /// arrival first: if that batch was replaced meanwhile, every slot is
-    /// left idle and the link free for the new one.
-    // The lane's buffers are passed in, not owned, so that the hot path
-    // allocates nothing; bundling them in a struct would only rename them.
-    #[allow(clippy::too_many_arguments)]
+    /// Link `nonce`'s actions (for its slots' jobs of batch epoch `epoch`)
+    /// are computed; `nexts` says what each slot's episode did. Records
+    /// finished episodes, hands out the next jobs (in slot order, from the
+    /// first batch in hand that has one) and writes each slot's command
+    /// into `cmds`; `slots` (the lane's) follow. A lane computing with the
+    /// batches it kept ([`Scheduler::keep_works`]) need not report the
+    /// arrival first: if they were replaced meanwhile, every slot is left
+    /// idle and the link free for the new ones.
     pub(crate) fn batch_done(
         &mut self,
         nonce: u64,
-        header: &ParamsHeader,
         epoch: u64,
         nexts: &[SlotNext],
         slots: &mut [SlotJob],
         cmds: &mut [SlotCommand],
         now: Duration,
     ) -> StepDone {
-        let same = self
-            .work
-            .as_ref()
-            .is_some_and(|w| w.header.same_batch(header))
-            && self.epoch == epoch;
+        let current = self.epoch == epoch;
         let Some(li) = self.links.iter().position(|l| l.info.nonce == nonce) else {
             return StepDone {
                 continuing: false,
@@ -876,28 +955,30 @@ impl Scheduler {
         };
         let mut continuing = false;
         let link = &mut self.links[li];
+        let works = &mut self.works;
         for (k, (slot, next)) in slots.iter_mut().zip(nexts).enumerate() {
-            let w = self.work.as_mut().filter(|_| same);
-            let cmd = match (next, w) {
-                (_, None) => {
+            let cmd = match next {
+                _ if !current => {
                     slot.job = None;
                     SlotCommand::default()
                 }
-                (SlotNext::Step, Some(_)) => SlotCommand {
+                SlotNext::Step => SlotCommand {
                     kind: slot_kind::STEP,
                     reserved: 0,
                     seed: 0,
                     tag: slot.tag,
                 },
-                (next, Some(w)) => {
+                next => {
                     // Finished or idle: record, then the next job.
-                    if let SlotNext::Finished(r) = next {
-                        if let Some(j) = slot.job.take() {
-                            w.results[j] = Some(*r);
-                            w.done += 1;
+                    if let (SlotNext::Finished(r), Some(j)) = (next, slot.job.take()) {
+                        if let Some(w) = work_of(works, j) {
+                            if w.results[j.index].is_none() {
+                                w.results[j.index] = Some(*r);
+                                w.done += 1;
+                            }
                         }
                     }
-                    let c = w.assign(&mut link.jobs[k]);
+                    let c = assign_next(works, &mut link.jobs[k]);
                     slot.set(c, link.jobs[k]);
                     c
                 }
@@ -914,7 +995,7 @@ impl Scheduler {
         }
         StepDone {
             continuing,
-            done: self.work.as_ref().is_some_and(Work::finished),
+            done: self.works.iter().any(Work::finished),
         }
     }
 }
@@ -1063,39 +1144,26 @@ pub(super) mod tests {
 
     /// Every slot of `l` with a job finishes its episode (return = job index).
     fn finish_all(s: &mut Scheduler, l: &mut FakeLane, now: Duration) -> StepDone {
-        let Arrival::Work { header, .. } = s.obs_arrived(l.nonce) else {
+        let Arrival::Work = s.obs_arrived(l.nonce) else {
             panic!("no work")
         };
-        finish_kept(s, l, &header, now)
+        finish_kept(s, l, now)
     }
 
-    /// [`finish_all`] by a lane that kept batch `header`: no arrival first.
-    fn finish_kept(
-        s: &mut Scheduler,
-        l: &mut FakeLane,
-        header: &ParamsHeader,
-        now: Duration,
-    ) -> StepDone {
+    /// [`finish_all`] by a lane that kept its batches: no arrival first.
+    fn finish_kept(s: &mut Scheduler, l: &mut FakeLane, now: Duration) -> StepDone {
         let nexts: Vec<SlotNext> = l
             .slots
             .slots
             .iter()
             .map(|sl| {
                 sl.job
-                    .map_or(SlotNext::Idle, |j| finished(sl.tag, j as f64))
+                    .map_or(SlotNext::Idle, |j| finished(sl.tag, j.index as f64))
             })
             .collect();
         let mut cmds = vec![SlotCommand::default(); l.slots.slots.len()];
         let epoch = l.slots.epoch;
-        s.batch_done(
-            l.nonce,
-            header,
-            epoch,
-            &nexts,
-            &mut l.slots.slots,
-            &mut cmds,
-            now,
-        )
+        s.batch_done(l.nonce, epoch, &nexts, &mut l.slots.slots, &mut cmds, now)
     }
 
     #[test]
@@ -1105,9 +1173,11 @@ pub(super) mod tests {
         let h = header(9, 0, 2, 1);
         s.params(&h, &payload(&h)).unwrap();
         hand_out(&mut s, 0, &mut [&mut a], ms(1));
-        let (kept, _) = s.lane_work().unwrap();
-        assert!(kept.same_batch(&h));
-        let done = finish_kept(&mut s, &mut a, &kept, ms(2));
+        let mut kept = KeptWorks::new();
+        s.keep_works(&a.slots.slots, &mut kept);
+        assert_eq!(kept.len(), 1);
+        assert!(kept[0].header.same_batch(&h));
+        let done = finish_kept(&mut s, &mut a, ms(2));
         assert_eq!((done.continuing, done.done), (false, true));
         let f = s.take_finished().unwrap();
         let order: Vec<f64> = f.results.iter().map(|r| r.returns[0]).collect();
@@ -1119,6 +1189,100 @@ pub(super) mod tests {
         assert_eq!(jobs(&a), [Some(0), Some(1)]);
     }
 
+    /// Parts of one generation from one session (what a worker host of
+    /// `fgrl cluster` sends): the second queues behind the first, the slots
+    /// freed by the first's last episodes take the second's jobs in the same
+    /// step, and each part comes back whole, in job order, as it finishes.
+    #[test]
+    fn a_second_part_queues_and_takes_the_slots_the_first_frees() {
+        let mut s = Scheduler::new(rules(1), ms(0));
+        let mut a = ready_link(&mut s, 0, 2, ms(0));
+        let first = header(9, 3, 3, 1);
+        let mut second = header(9, 3, 2, 1);
+        second.reserved = 3; // sets 3..5 of the generation
+        assert_eq!(
+            s.params(&first, &payload(&first)),
+            Ok(Params::Accepted { replaced: None })
+        );
+        assert_eq!(
+            s.params(&second, &payload(&second)),
+            Ok(Params::Accepted { replaced: None }),
+            "a part of the same session queues: it replaces nothing"
+        );
+        assert_eq!(s.params(&second, &payload(&second)), Ok(Params::Duplicate));
+        assert_eq!(s.epoch(), 0);
+        hand_out(&mut s, 0, &mut [&mut a], ms(1));
+        assert_eq!(jobs(&a), [Some(0), Some(1)], "the first part's jobs first");
+        let mut kept = KeptWorks::new();
+        s.keep_works(&a.slots.slots, &mut kept);
+        assert_eq!(kept.len(), 1);
+        // Both episodes end: one slot takes the first part's last job, the
+        // other the second part's first, in the same step.
+        let done = finish_kept(&mut s, &mut a, ms(2));
+        assert_eq!((done.continuing, done.done), (true, false));
+        assert_eq!(jobs(&a), [Some(2), Some(0)]);
+        let tags: Vec<EpisodeTag> = a.slots.slots.iter().map(|sl| sl.tag).collect();
+        assert_eq!(tags, [first.job(2).tag, second.job(0).tag]);
+        assert_eq!(
+            tags[1].set, 3,
+            "the second part's sets count from its first"
+        );
+        s.keep_works(&a.slots.slots, &mut kept);
+        assert_eq!(kept.len(), 2, "a link computes with both parts' parameters");
+        let done = finish_kept(&mut s, &mut a, ms(3));
+        assert!(done.done);
+        let f = s.take_finished().unwrap();
+        assert!(f.header.same_batch(&first));
+        let order: Vec<f64> = f.results.iter().map(|r| r.returns[0]).collect();
+        assert_eq!(order, [0.0, 1.0, 2.0]);
+        assert!(s.take_finished().is_none(), "the second part is not done");
+        assert_eq!(jobs(&a), [Some(1), None]);
+        s.keep_works(&a.slots.slots, &mut kept);
+        assert_eq!(kept.len(), 1, "the finished part is let go");
+        assert!(kept[0].header.same_batch(&second));
+        // A resend of the finished part is known.
+        assert_eq!(s.params(&first, &payload(&first)), Ok(Params::Duplicate));
+        let done = finish_kept(&mut s, &mut a, ms(4));
+        assert_eq!((done.continuing, done.done), (false, true));
+        let f = s.take_finished().unwrap();
+        assert!(f.header.same_batch(&second));
+        assert_eq!(f.results.len(), 2);
+        assert!(s.batch().is_none());
+    }
+
+    /// A restarted trainer's batch replaces every batch in hand, queued or
+    /// running.
+    #[test]
+    fn another_session_replaces_every_batch_in_hand() {
+        let mut s = Scheduler::new(rules(1), ms(0));
+        let mut a = ready_link(&mut s, 0, 2, ms(0));
+        let first = header(9, 3, 2, 1);
+        let mut second = header(9, 3, 2, 1);
+        second.reserved = 2;
+        s.params(&first, &payload(&first)).unwrap();
+        s.params(&second, &payload(&second)).unwrap();
+        hand_out(&mut s, 0, &mut [&mut a], ms(1));
+        let new = header(10, 3, 1, 1);
+        assert_eq!(
+            s.params(&new, &payload(&new)),
+            Ok(Params::Accepted { replaced: Some(3) })
+        );
+        assert_eq!(s.epoch(), 1);
+        let done = finish_kept(&mut s, &mut a, ms(2));
+        assert_eq!((done.continuing, done.done), (false, false));
+        assert!(s.take_finished().is_none());
+        a.slots.follow(s.epoch());
+        hand_out(&mut s, 0, &mut [&mut a], ms(3));
+        assert_eq!(jobs(&a), [Some(0), None], "only the new batch's one job");
+        let done = finish_kept(&mut s, &mut a, ms(4));
+        assert!(done.done);
+        assert!(s.take_finished().unwrap().header.same_batch(&new));
+        assert!(
+            s.take_finished().is_none(),
+            "the replaced parts never come back"
+        );
+    }
+
     #[test]
     fn a_kept_batch_replaced_meanwhile_leaves_the_link_idle_and_free() {
         let mut s = Scheduler::new(rules(1), ms(0));
@@ -1126,11 +1290,10 @@ pub(super) mod tests {
         let h = header(9, 0, 4, 1);
         s.params(&h, &payload(&h)).unwrap();
         hand_out(&mut s, 0, &mut [&mut a], ms(1));
-        let (kept, _) = s.lane_work().unwrap();
         // A restarted trainer's batch replaces it before the lane syncs.
         let h2 = header(10, 0, 2, 1);
         s.params(&h2, &payload(&h2)).unwrap();
-        let done = finish_kept(&mut s, &mut a, &kept, ms(2));
+        let done = finish_kept(&mut s, &mut a, ms(2));
         assert_eq!((done.continuing, done.done), (false, false));
         assert_eq!(jobs(&a), [None, None]);
         a.slots.follow(s.epoch());
@@ -1138,8 +1301,13 @@ pub(super) mod tests {
         assert_eq!(jobs(&a), [Some(0), Some(1)]);
     }
 
+    /// The job index of each of `l`'s slots.
     fn jobs(l: &FakeLane) -> Vec<Option<usize>> {
-        l.slots.slots.iter().map(|s| s.job).collect()
+        l.slots
+            .slots
+            .iter()
+            .map(|s| s.job.map(|j| j.index))
+            .collect()
     }
 
     #[test]
@@ -1284,7 +1452,7 @@ pub(super) mod tests {
         assert!(matches!(s.obs_arrived(a.nonce), Arrival::Gone));
         let mut cmds = [SlotCommand::default(); 2];
         let nexts = [finished(a.slots.slots[0].tag, 0.0), SlotNext::Idle];
-        let done = s.batch_done(a.nonce, &h, 0, &nexts, &mut a.slots.slots, &mut cmds, ms(3));
+        let done = s.batch_done(a.nonce, 0, &nexts, &mut a.slots.slots, &mut cmds, ms(3));
         assert_eq!(
             done,
             StepDone {
@@ -1343,10 +1511,9 @@ pub(super) mod tests {
         hand_out(&mut s, 0, &mut [&mut a], ms(1));
         // The simulator answers; while the lane computes, a restarted trainer
         // (another session) sends generation 4 again.
-        let Arrival::Work { header: got, .. } = s.obs_arrived(a.nonce) else {
+        let Arrival::Work = s.obs_arrived(a.nonce) else {
             panic!("no work")
         };
-        assert!(got.same_batch(&old));
         let new = header(10, 4, 2, 1);
         assert_eq!(
             s.params(&new, &payload(&new)),
@@ -1354,8 +1521,8 @@ pub(super) mod tests {
         );
         assert_eq!(s.epoch(), 1);
         assert_eq!(s.batch().unwrap().trainer_session, 10);
-        // The old batch's episodes end on the simulator: computed against the
-        // old header, they are not recorded and the slots go idle.
+        // The old batch's episodes end on the simulator: computed in the old
+        // epoch, they are not recorded and the slots go idle.
         let nexts: Vec<SlotNext> = a
             .slots
             .slots
@@ -1363,15 +1530,7 @@ pub(super) mod tests {
             .map(|sl| finished(sl.tag, 1.0))
             .collect();
         let mut cmds = [SlotCommand::default(); 2];
-        let done = s.batch_done(
-            a.nonce,
-            &old,
-            0,
-            &nexts,
-            &mut a.slots.slots,
-            &mut cmds,
-            ms(2),
-        );
+        let done = s.batch_done(a.nonce, 0, &nexts, &mut a.slots.slots, &mut cmds, ms(2));
         assert_eq!(
             done,
             StepDone {
@@ -1412,10 +1571,10 @@ pub(super) mod tests {
         }];
         b.slots.screen(&mut reports).unwrap();
         assert_eq!(reports[0].kind, slot_kind::IDLE);
-        let Arrival::Work { header: h, .. } = s.obs_arrived(b.nonce) else {
+        let Arrival::Work = s.obs_arrived(b.nonce) else {
             panic!("no work")
         };
-        assert!(h.same_batch(&new));
+        assert!(s.batch().unwrap().same_batch(&new));
         // What the lane's episode makes of the screened report.
         let next = match reports[0].kind {
             slot_kind::IDLE => SlotNext::Idle,
@@ -1425,7 +1584,6 @@ pub(super) mod tests {
         let epoch = b.slots.epoch;
         let done = s.batch_done(
             b.nonce,
-            &h,
             epoch,
             &[next],
             &mut b.slots.slots,
@@ -1436,7 +1594,7 @@ pub(super) mod tests {
         assert_eq!(jobs(&b), [Some(0)]);
         assert_eq!(cmds[0].tag, new.job(0).tag);
         // Nothing of the old batch was recorded.
-        assert!(s.work.as_ref().unwrap().results.iter().all(Option::is_none));
+        assert!(s.works[0].results.iter().all(Option::is_none));
     }
 
     #[test]
@@ -1448,7 +1606,8 @@ pub(super) mod tests {
             let mut l = ready_link(&mut s, strike as u32, 1, ms(0));
             hand_out(&mut s, 0, &mut [&mut l], ms(0));
             assert_eq!(jobs(&l), [Some(0)]);
-            s.link_non_finite(l.nonce, "slot 0 sent reward = NaN".into(), Some(0));
+            let job = l.slots.slots[0].job;
+            s.link_non_finite(l.nonce, "slot 0 sent reward = NaN".into(), job);
             let live = s.liveness(ms(1), false, &[]).unwrap();
             assert_eq!(live.lost.len(), 1);
             assert!(live.lost[0].kill, "a managed simulator is killed");
@@ -1463,7 +1622,7 @@ pub(super) mod tests {
         let slots = LaneSlots {
             epoch: 0,
             slots: vec![SlotJob {
-                job: Some(0),
+                job: Some(JobRef { work: 1, index: 0 }),
                 tag: EpisodeTag {
                     generation: 1,
                     ..EpisodeTag::default()
