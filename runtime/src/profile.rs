@@ -36,7 +36,9 @@ use std::path::{Path, PathBuf};
 use hdrhistogram::Histogram;
 use serde_json::{json, Value};
 
-use fgrl_ipc::profiler::{load_file, new_hist, Hop, ProcessProfile, Profiler, DIR, HOPS};
+use fgrl_ipc::profiler::{
+    load_file, new_hist, slot_occupancy, Counter, Hop, ProcessProfile, Profiler, DIR, HOPS,
+};
 use fgrl_ipc::protocol::now_ns;
 
 /// Reads every profile file of a run folder (or of its `profile/` folder).
@@ -159,6 +161,17 @@ pub fn report(profiles: &[ProcessProfile]) -> String {
                 hop.name(),
                 hop.recorder(),
                 0
+            ));
+        }
+    }
+    for p in profiles {
+        if let Some(o) = slot_occupancy(&p.counts) {
+            s.push_str(&format!(
+                "{:<20} {:<10} {:>9.1} % of {} slot steps ran an episode\n",
+                "slot occupancy",
+                p.label(),
+                100.0 * o,
+                p.counts[Counter::SlotSteps as usize]
             ));
         }
     }
@@ -396,6 +409,8 @@ mod tests {
             sim.record(Hop::SimStep, 5_000_000 * i, 5_000_000 * i + 2_000, 0, 1);
             pol.record(Hop::SimToPolicy, 7 * i, 7 * i + 50_000, 1, 2);
         }
+        pol.count(Counter::SlotSteps, 800);
+        pol.count(Counter::BusySlotSteps, 600);
         sim.record(Hop::Batch, 0, 10, 0, 5); // unknown start: ignored
         assert!(sim.hist(Hop::Batch).is_empty());
         assert_eq!(sim.hist(Hop::RoundTrip).len(), 1000);
@@ -416,6 +431,12 @@ mod tests {
             assert!(table.contains(hop.name()), "{table}");
         }
         assert!(table.contains("not recorded"));
+        assert_eq!(ps[0].counts, [800, 600]);
+        assert_eq!(ps[1].counts, [0, 0]);
+        assert!(
+            table.contains("75.0 % of 800 slot steps"),
+            "the policy's slot occupancy: {table}"
+        );
         let (_, trace) = profile_cmd(dir.path(), None).unwrap();
         let v: Value = serde_json::from_str(&std::fs::read_to_string(trace).unwrap()).unwrap();
         let xs: Vec<&Value> = v["traceEvents"]
@@ -441,6 +462,7 @@ mod tests {
             let mut p = Profiler::new("policy", 0, Some(dir.path().to_path_buf()));
             for i in 1..=n {
                 p.record(Hop::PolicyCompute, i, i + 1000, 0, 1);
+                p.count(Counter::SlotSteps, 2);
             }
             p.write();
             p.write(); // writing twice does not count twice
@@ -456,6 +478,11 @@ mod tests {
             .unwrap()
             .1;
         assert_eq!(h.len(), 500);
+        assert_eq!(
+            p.counts[Counter::SlotSteps as usize],
+            1000,
+            "counters add up too"
+        );
         assert_eq!(p.events.len(), 200, "the window is the latest process's");
 
         let mut sim = Profiler::new("sim", 2, Some(dir.path().to_path_buf()));

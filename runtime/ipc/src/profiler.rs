@@ -115,6 +115,37 @@ impl Hop {
     }
 }
 
+/// Counts a process keeps beside its hops' histograms.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Counter {
+    /// Slots of the simulator batches a policy computed (slots × batches):
+    /// what its simulators could have stepped.
+    SlotSteps = 0,
+    /// Of those, the slots that ran an episode: the rest waited, idle, for
+    /// the batch's other episodes (the tail of a batch or of a part of one).
+    BusySlotSteps = 1,
+}
+
+/// Every counter, in their numbering.
+pub const COUNTERS: [Counter; 2] = [Counter::SlotSteps, Counter::BusySlotSteps];
+
+impl Counter {
+    /// Its name in the profile file.
+    pub fn name(self) -> &'static str {
+        match self {
+            Counter::SlotSteps => "slot_steps",
+            Counter::BusySlotSteps => "busy_slot_steps",
+        }
+    }
+}
+
+/// Busy slot steps over slot steps: how full a policy kept its simulators'
+/// slots (None before any batch).
+pub fn slot_occupancy(counts: &[u64; COUNTERS.len()]) -> Option<f64> {
+    let all = counts[Counter::SlotSteps as usize];
+    (all > 0).then(|| counts[Counter::BusySlotSteps as usize] as f64 / all as f64)
+}
+
 /// One raw event of the window.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
 pub struct Event {
@@ -133,12 +164,20 @@ pub struct Profiler {
     role: String,
     id: usize,
     hists: Vec<Histogram<u64>>,
+    counts: [u64; COUNTERS.len()],
     events: Vec<Event>,
     dir: Option<PathBuf>,
     /// What an earlier process of the same role and id (before a restart or
     /// a resume) left in the file: added to this process's counts on write.
     /// Read at the first write.
-    earlier: Option<(Vec<Histogram<u64>>, Vec<Event>)>,
+    earlier: Option<Earlier>,
+}
+
+/// The counts an earlier process left in the file.
+struct Earlier {
+    hists: Vec<Histogram<u64>>,
+    counts: [u64; COUNTERS.len()],
+    events: Vec<Event>,
 }
 
 /// An empty histogram with the bounds every profile uses (1 ns to [`MAX_NS`]).
@@ -154,6 +193,7 @@ impl Profiler {
             role: role.to_string(),
             id,
             hists: HOPS.iter().map(|_| new_hist()).collect(),
+            counts: [0; COUNTERS.len()],
             events: Vec::with_capacity(WINDOW_EVENTS),
             dir,
             earlier: None,
@@ -177,6 +217,7 @@ impl Profiler {
         }
         let mut hists: Vec<Histogram<u64>> = HOPS.iter().map(|_| new_hist()).collect();
         let mut events = Vec::new();
+        let mut counts = [0; COUNTERS.len()];
         if path.exists() {
             match load_file(path) {
                 Ok(p) => {
@@ -185,11 +226,16 @@ impl Profiler {
                         let _ = hists[hop as usize].add(&h);
                     }
                     events = p.events;
+                    counts = p.counts;
                 }
                 Err(e) => tracing::warn!("fgrl {}: profile {e}; starting it again", self.role),
             }
         }
-        self.earlier = Some((hists, events));
+        self.earlier = Some(Earlier {
+            hists,
+            counts,
+            events,
+        });
     }
 
     /// Records a hop from `start_ns` to `end_ns` (ignored when `start_ns` is 0,
@@ -211,6 +257,17 @@ impl Profiler {
         }
     }
 
+    /// Adds `n` to counter `c`. Never allocates.
+    #[inline]
+    pub fn count(&mut self, c: Counter, n: u64) {
+        self.counts[c as usize] += n;
+    }
+
+    /// The counters (this process's, without an earlier one's).
+    pub fn counts(&self) -> &[u64; COUNTERS.len()] {
+        &self.counts
+    }
+
     /// Moves `other`'s counts into these (a policy lane's into its
     /// process's, before a write): `other` is empty afterwards. Trace events
     /// beyond the window's room are dropped, as [`Profiler::record`] does.
@@ -219,6 +276,9 @@ impl Profiler {
             // Same bounds, so adding cannot fail.
             let _ = h.add(&*o);
             o.reset();
+        }
+        for (c, o) in self.counts.iter_mut().zip(other.counts.iter_mut()) {
+            *c += std::mem::take(o);
         }
         let room = WINDOW_EVENTS.saturating_sub(self.events.len());
         self.events.extend(other.events.drain(..).take(room));
@@ -256,10 +316,10 @@ impl Profiler {
         if let Some(p) = path.parent() {
             std::fs::create_dir_all(p).map_err(|e| e.to_string())?;
         }
-        let (earlier, earlier_events) = self.earlier.as_ref().expect("loaded before writing");
+        let earlier = self.earlier.as_ref().expect("loaded before writing");
         let mut hops = serde_json::Map::new();
         for &hop in &HOPS {
-            let mut h = earlier[hop as usize].clone();
+            let mut h = earlier.hists[hop as usize].clone();
             h.add(&self.hists[hop as usize])
                 .map_err(|e| format!("{e:?}"))?;
             if h.is_empty() {
@@ -273,13 +333,21 @@ impl Profiler {
         }
         // The trace window is one process's: the earlier one's until this one has its own.
         let window = if self.events.is_empty() {
-            earlier_events
+            &earlier.events
         } else {
             &self.events
         };
         let events: Vec<Value> = window
             .iter()
             .map(|e| json!([e.hop, e.tid, e.start_ns, e.dur_ns]))
+            .collect();
+        let counters: serde_json::Map<String, Value> = COUNTERS
+            .iter()
+            .map(|&c| {
+                let n = earlier.counts[c as usize] + self.counts[c as usize];
+                (c.name().to_string(), json!(n))
+            })
+            .filter(|(_, n)| n != &json!(0))
             .collect();
         let doc = json!({
             "format": FORMAT,
@@ -288,6 +356,7 @@ impl Profiler {
             "pid": std::process::id(),
             "written_ns": now_ns(),
             "hops": hops,
+            "counters": counters,
             "events": events,
         });
         write_atomic(path, doc.to_string().as_bytes()).map_err(|e| e.to_string())
@@ -324,6 +393,8 @@ pub struct ProcessProfile {
     pub pid: u32,
     /// Histograms by hop.
     pub hops: Vec<(Hop, Histogram<u64>)>,
+    /// The counters, by [`Counter`] (0 where the file has none).
+    pub counts: [u64; COUNTERS.len()],
     /// Event window.
     pub events: Vec<Event>,
 }
@@ -404,11 +475,23 @@ pub fn load_file(path: &Path) -> Result<ProcessProfile, ProfileError> {
             dur_ns: f(3)?,
         });
     }
+    let mut counts = [0; COUNTERS.len()];
+    // Files written before the counters existed have none.
+    if let Some(cs) = v.get("counters") {
+        for (name, n) in cs.as_object().ok_or_else(|| bad("counters"))? {
+            let c = COUNTERS
+                .iter()
+                .find(|c| c.name() == name)
+                .ok_or_else(|| bad(&format!("unknown counter {name}")))?;
+            counts[*c as usize] = n.as_u64().ok_or_else(|| bad(&format!("counters.{name}")))?;
+        }
+    }
     Ok(ProcessProfile {
         role: v["role"].as_str().ok_or_else(|| bad("role"))?.to_string(),
         id: v["id"].as_u64().ok_or_else(|| bad("id"))? as usize,
         pid: v["pid"].as_u64().unwrap_or(0) as u32,
         hops,
+        counts,
         events,
     })
 }

@@ -8,10 +8,19 @@
 //!   `env_steps` and `wall_seconds`; generation 0 includes the start-up),
 //!   and the two rates (`cluster.cluster_steps_per_s`,
 //!   `cluster.launch_steps_per_s`: which side a pair's noise is on);
+//! * `cluster.cpu_per_step_ratio`: CPU seconds per env step of every process
+//!   of the cluster run (trainer, hosts and all they start) over the
+//!   launched run's, start-up included: on a machine whose cores the runs
+//!   keep busy, what the cluster's extra processes cost;
 //! * `cluster.bytes_to_host_per_generation` / `cluster.bytes_to_trainer_per_generation`:
 //!   per host and training batch, from the trainer's `profile/cluster.jsonl`;
 //! * `cluster.params_to_host_p50_ms`, `…_p99_ms`, `cluster.returns_from_host_p50_ms`,
 //!   `…_p99_ms`: the cross-host hops of the trainer's profile;
+//! * `cluster.host_slot_occupancy` / `cluster.launch_slot_occupancy`: of the
+//!   slots of every simulator batch the hosts' policies (together) and the
+//!   launched policy computed, the share that ran an episode (the rest
+//!   waited for a batch's or a part's last episodes): the tails the
+//!   throughput loses, without the machine's noise;
 //! * `cluster.same_figures`: 1 when both runs' `metrics.csv` (time columns
 //!   aside) are identical.
 //!
@@ -27,13 +36,13 @@ use std::process::{Child, Stdio};
 
 use anyhow::{bail, Context};
 
-use super::runtime::{fgrl_command, metrics_column};
+use super::runtime::{fgrl_command, measure_cpu, metrics_column, CpuUse};
 use super::suite::{BenchLog, ClusteringBench};
 use crate::cluster::traffic;
 use crate::config::RunConfig;
 use crate::metrics::{median, without_timing};
 use crate::processes::ProcessGraph;
-use fgrl_ipc::profiler::Hop;
+use fgrl_ipc::profiler::{Hop, COUNTERS};
 
 /// Back-to-back pairs measured: the two runs of a pair are 10 % apart from
 /// one pair to the next on a shared machine, so the median needs several.
@@ -113,6 +122,31 @@ fn traffic(run: &Path) -> anyhow::Result<(Vec<f64>, Vec<f64>)> {
     Ok((to_host, to_trainer))
 }
 
+/// The slot occupancy of the policies whose profiles are in `dirs`
+/// (`DIR/profile/policy-*.json`), all counted together.
+fn slot_occupancy(dirs: &[std::path::PathBuf]) -> anyhow::Result<f64> {
+    let mut counts = [0u64; COUNTERS.len()];
+    for d in dirs {
+        for p in crate::profile::load_dir(d)?
+            .into_iter()
+            .filter(|p| p.role == "policy")
+        {
+            for (c, n) in counts.iter_mut().zip(p.counts) {
+                *c += n;
+            }
+        }
+    }
+    fgrl_ipc::profiler::slot_occupancy(&counts).with_context(|| {
+        format!(
+            "no policy slot counts in the profiles of {}",
+            dirs.iter()
+                .map(|d| d.display().to_string())
+                .collect::<Vec<_>>()
+                .join(", ")
+        )
+    })
+}
+
 /// p50 and p99 of a hop of the trainer's profile, ms.
 fn hop_ms(run: &Path, hop: Hop) -> anyhow::Result<(f64, f64)> {
     let p = fgrl_ipc::profiler::load_file(&run.join("profile").join("trainer-0.json"))
@@ -141,23 +175,29 @@ pub(crate) fn cluster_suite(opts: &ClusteringBench, log: &mut BenchLog) -> anyho
         let dir = tmp.path().join(format!("cluster-{pair}"));
         // Every other pair runs the cluster first, so a machine that gets
         // slower or faster over the suite favours neither side.
+        let run = dir.join("run");
+        let cluster = || cluster_run(opts.config, &sets, graph.slots, &dir);
+        let mut cluster_cpu = CpuUse::default();
         if pair % 2 == 1 {
-            cluster_run(opts.config, &sets, graph.slots, &dir)?;
+            cluster_cpu = measure_cpu(cluster, &run)?;
         }
         let mut s = sets.clone();
         s.push("processes.sim.count=2".into());
-        let o = fgrl_command("launch", opts.config, &s, &launched)?.output()?;
-        if !o.status.success() {
-            bail!(
-                "fgrl launch: {}\n{}",
-                o.status,
-                String::from_utf8_lossy(&o.stderr)
-            );
-        }
+        let launch = || {
+            let o = fgrl_command("launch", opts.config, &s, &launched)?.output()?;
+            if !o.status.success() {
+                bail!(
+                    "fgrl launch: {}\n{}",
+                    o.status,
+                    String::from_utf8_lossy(&o.stderr)
+                );
+            }
+            Ok(())
+        };
+        let launch_cpu = measure_cpu(launch, &launched)?;
         if pair % 2 == 0 {
-            cluster_run(opts.config, &sets, graph.slots, &dir)?;
+            cluster_cpu = measure_cpu(cluster, &run)?;
         }
-        let run = dir.join("run");
         let (cluster_rate, launch_rate) = (steps_per_second(&run)?, steps_per_second(&launched)?);
         log.record(
             "cluster.cluster_steps_per_s",
@@ -172,6 +212,25 @@ pub(crate) fn cluster_suite(opts: &ClusteringBench, log: &mut BenchLog) -> anyho
             "cluster / launch env steps per s",
         );
         ratios.push(ratio);
+        log.record(
+            "cluster.cpu_per_step_ratio",
+            cluster_cpu.cpu_us_per_step() / launch_cpu.cpu_us_per_step(),
+            "cluster / launch CPU s per env step",
+        );
+        let hosts: Vec<_> = ["a", "b"]
+            .iter()
+            .map(|n| dir.join(format!("host-{n}")))
+            .collect();
+        log.record(
+            "cluster.host_slot_occupancy",
+            slot_occupancy(&hosts)?,
+            "busy / all slot steps",
+        );
+        log.record(
+            "cluster.launch_slot_occupancy",
+            slot_occupancy(std::slice::from_ref(&launched))?,
+            "busy / all slot steps",
+        );
         let read = |d: &Path| std::fs::read_to_string(d.join(crate::train::files::METRICS));
         same &= without_timing(&read(&run)?) == without_timing(&read(&launched)?);
         let (mut to_host, mut to_trainer) = traffic(&run)?;

@@ -384,7 +384,7 @@ fn run_checked(mut cmd: Command, what: &str) -> anyhow::Result<()> {
 
 /// CPU and wall time of finished child processes, and the env steps they made.
 #[derive(Default)]
-struct CpuUse {
+pub(crate) struct CpuUse {
     cpu_s: f64,
     wall_s: f64,
     steps: f64,
@@ -396,7 +396,7 @@ impl CpuUse {
         self.wall_s += o.wall_s;
         self.steps += o.steps;
     }
-    fn cpu_us_per_step(&self) -> f64 {
+    pub(crate) fn cpu_us_per_step(&self) -> f64 {
         self.cpu_s * 1e6 / self.steps.max(1.0)
     }
     fn utilisation(&self, cores: f64) -> f64 {
@@ -422,7 +422,10 @@ fn children_cpu_seconds() -> f64 {
 
 /// Runs `f` (which starts and waits for an fgrl process writing `dir`) and
 /// returns the CPU, wall time and env steps of that process and its children.
-fn measure_cpu(f: impl FnOnce() -> anyhow::Result<()>, dir: &Path) -> anyhow::Result<CpuUse> {
+pub(crate) fn measure_cpu(
+    f: impl FnOnce() -> anyhow::Result<()>,
+    dir: &Path,
+) -> anyhow::Result<CpuUse> {
     let (cpu0, t0) = (children_cpu_seconds(), std::time::Instant::now());
     f()?;
     let (cpu, wall) = (children_cpu_seconds() - cpu0, t0.elapsed().as_secs_f64());

@@ -19,6 +19,10 @@
 use std::collections::BTreeMap;
 use std::time::{Duration, Instant};
 
+/// Parts a host holds at once by default ([`Dispatcher::max_in_flight`]):
+/// one running and one queued behind it at the host's policy.
+pub(crate) const HELD_PARTS: usize = 2;
+
 /// A worker host's id (random, chosen by the host per process).
 pub(crate) type HostId = u64;
 
@@ -129,7 +133,7 @@ impl<R> Dispatcher<R> {
             state: Vec::new(),
             next_set: 0,
             timeout,
-            max_in_flight: 2,
+            max_in_flight: HELD_PARTS,
             guided: true,
         }
     }

@@ -28,6 +28,7 @@ use zenoh::qos::CongestionControl;
 use zenoh::sample::SampleKind;
 use zenoh::{Session, Wait};
 
+use super::dispatch::HELD_PARTS;
 use super::wire::{
     self, Hello, JoinReply, PartMsg, PartOutcome, PartParams, ReturnsMsg, WireReturn,
 };
@@ -286,9 +287,15 @@ struct Running {
 }
 
 /// How long the worker waits for returns before it looks for new parts
-/// again while parts run (a part that arrives meanwhile waits at most this
-/// long before the policy queues it).
-const RETURNS_POLL: Duration = Duration::from_millis(2);
+/// again, while fewer parts run than the trainer keeps at a host
+/// ([`HELD_PARTS`]): the next one is on its way, and waits at most this long
+/// before the policy queues it.
+const POLL_EXPECTING_A_PART: Duration = Duration::from_millis(1);
+
+/// The same with [`HELD_PARTS`] parts running: no other part comes before
+/// one of them is done (only the trainer's other messages, which can wait).
+/// Waking every millisecond here cost each host a few per cent of a core.
+const POLL_HOLDING_ALL: Duration = Duration::from_millis(50);
 
 fn serve_loop(
     session: &Session,
@@ -401,7 +408,12 @@ fn serve_loop(
         if running.is_empty() {
             continue;
         }
-        for (ticket, returns) in runner.poll(RETURNS_POLL)? {
+        let wait = if running.len() >= HELD_PARTS {
+            POLL_HOLDING_ALL
+        } else {
+            POLL_EXPECTING_A_PART
+        };
+        for (ticket, returns) in runner.poll(wait)? {
             let Some(k) = running.iter().position(|r| r.ticket == ticket) else {
                 continue;
             };

@@ -413,6 +413,13 @@ fn serve_link(ctx: &PolicyCtx<'_>, lane: usize, link: &mut LaneLink) -> Result<S
             policy_recv_ns: recv_ns,
             ..act_header(seat, link.step + 1, n, act_len)
         };
+        let busy = link
+            .batch
+            .jobs
+            .slots
+            .iter()
+            .filter(|s| s.job.is_some())
+            .count();
         link.batch.compute(
             ctx.policy,
             &ctx.config.reward,
@@ -439,7 +446,7 @@ fn serve_link(ctx: &PolicyCtx<'_>, lane: usize, link: &mut LaneLink) -> Result<S
             done
         };
         let done_ns = now_ns();
-        ctx.record_lane(lane, Hop::PolicyCompute, recv_ns, done_ns, seat, generation);
+        ctx.record_compute(lane, recv_ns, done_ns, seat, generation, busy, n);
         if done.continuing {
             link.step += 1;
             cmds.policy_done_ns = done_ns;

@@ -19,7 +19,7 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Condvar, Mutex, MutexGuard};
 use std::time::{Duration, Instant};
 
-use fgrl_ipc::profiler::{Hop, Profiler};
+use fgrl_ipc::profiler::{Counter, Hop, Profiler};
 use fgrl_ipc::protocol::{random_id, MAX_LEVELS};
 use fgrl_ipc::{channels, IpcError, Ports, RunNode};
 use fgrl_policy::Policy;
@@ -80,6 +80,26 @@ impl PolicyCtx<'_> {
             .lock()
             .unwrap_or_else(|e| e.into_inner())
             .record(hop, start, end, tid, generation);
+    }
+    /// Records lane `lane`'s compute of one simulator batch of `slots`
+    /// slots, `busy` of which ran an episode (the slot occupancy counters).
+    #[allow(clippy::too_many_arguments)]
+    fn record_compute(
+        &self,
+        lane: usize,
+        start: u64,
+        end: u64,
+        tid: u32,
+        generation: u64,
+        busy: usize,
+        slots: usize,
+    ) {
+        let mut p = self.prof.lanes[lane]
+            .lock()
+            .unwrap_or_else(|e| e.into_inner());
+        p.record(Hop::PolicyCompute, start, end, tid, generation);
+        p.count(Counter::SlotSteps, slots as u64);
+        p.count(Counter::BusySlotSteps, busy as u64);
     }
     /// The scheduler's time.
     fn now(&self) -> Duration {
