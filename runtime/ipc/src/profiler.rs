@@ -263,11 +263,6 @@ impl Profiler {
         self.counts[c as usize] += n;
     }
 
-    /// The counters (this process's, without an earlier one's).
-    pub fn counts(&self) -> &[u64; COUNTERS.len()] {
-        &self.counts
-    }
-
     /// Moves `other`'s counts into these (a policy lane's into its
     /// process's, before a write): `other` is empty afterwards. Trace events
     /// beyond the window's room are dropped, as [`Profiler::record`] does.
@@ -343,11 +338,9 @@ impl Profiler {
             .collect();
         let counters: serde_json::Map<String, Value> = COUNTERS
             .iter()
-            .map(|&c| {
-                let n = earlier.counts[c as usize] + self.counts[c as usize];
-                (c.name().to_string(), json!(n))
-            })
-            .filter(|(_, n)| n != &json!(0))
+            .map(|&c| (c, earlier.counts[c as usize] + self.counts[c as usize]))
+            .filter(|&(_, n)| n > 0)
+            .map(|(c, n)| (c.name().to_string(), json!(n)))
             .collect();
         let doc = json!({
             "format": FORMAT,

@@ -275,15 +275,53 @@ fn beat_thread(
     })
 }
 
-/// A part handed to the host's policy, waiting for its returns.
-struct Running {
-    ticket: u64,
+/// Which part of which batch a message was, and when it came: what its
+/// returns message repeats.
+#[derive(Clone, Copy, PartialEq, Eq)]
+struct PartOf {
     trainer_session: u64,
     batch: u64,
     part: u32,
-    levels: usize,
     part_sent_unix_ns: u64,
     recv_unix_ns: u64,
+}
+
+impl PartOf {
+    fn new(m: &PartMsg, recv_unix_ns: u64) -> Self {
+        PartOf {
+            trainer_session: m.trainer_session,
+            batch: m.batch,
+            part: m.part,
+            part_sent_unix_ns: m.sent_unix_ns,
+            recv_unix_ns,
+        }
+    }
+
+    /// The same part of the same batch (whenever it was sent).
+    fn same_part(&self, other: &PartOf) -> bool {
+        (self.trainer_session, self.batch, self.part)
+            == (other.trainer_session, other.batch, other.part)
+    }
+
+    /// Its returns message from `host`, sent now.
+    fn reply(&self, host: u64, outcome: PartOutcome) -> ReturnsMsg {
+        ReturnsMsg {
+            host,
+            trainer_session: self.trainer_session,
+            batch: self.batch,
+            part: self.part,
+            outcome,
+            part_sent_unix_ns: self.part_sent_unix_ns,
+            recv_unix_ns: self.recv_unix_ns,
+            sent_unix_ns: wire::unix_ns(),
+        }
+    }
+}
+
+/// A part handed to the host's policy, waiting for its returns.
+struct Running {
+    ticket: u64,
+    of: PartOf,
 }
 
 /// How long the worker waits for returns before it looks for new parts
@@ -316,6 +354,7 @@ fn serve_loop(
     let mut local_session = random_id();
     let mut joined_once = false;
     let mut running: Vec<Running> = Vec::new();
+    let levels = runner.batch_header(Phase::Train).num_levels as usize;
     let send_back = |back: ReturnsMsg| {
         session
             .put(wire::returns_key(run), wire::encode(&back))
@@ -371,30 +410,11 @@ fn serve_loop(
                 runner.abandon();
             }
             Ok(Incoming::Part(m, recv)) if Some(m.trainer_session) == trainer => {
-                let held = running.iter().any(|r| {
-                    (r.trainer_session, r.batch, r.part) == (m.trainer_session, m.batch, m.part)
-                });
-                if !held {
+                let of = PartOf::new(&m, recv);
+                if !running.iter().any(|r| r.of.same_part(&of)) {
                     match start_part(&m, &mut cache, runner, local_session)? {
-                        Started::Running(ticket) => running.push(Running {
-                            ticket,
-                            trainer_session: m.trainer_session,
-                            batch: m.batch,
-                            part: m.part,
-                            levels: runner_levels(runner),
-                            part_sent_unix_ns: m.sent_unix_ns,
-                            recv_unix_ns: recv,
-                        }),
-                        Started::Refused(outcome) => send_back(ReturnsMsg {
-                            host: me.host,
-                            trainer_session: m.trainer_session,
-                            batch: m.batch,
-                            part: m.part,
-                            outcome,
-                            part_sent_unix_ns: m.sent_unix_ns,
-                            recv_unix_ns: recv,
-                            sent_unix_ns: wire::unix_ns(),
-                        })?,
+                        Started::Running(ticket) => running.push(Running { ticket, of }),
+                        Started::Refused(outcome) => send_back(of.reply(me.host, outcome))?,
                     }
                 }
                 continue; // another part may be waiting
@@ -417,34 +437,19 @@ fn serve_loop(
             let Some(k) = running.iter().position(|r| r.ticket == ticket) else {
                 continue;
             };
-            let r = running.remove(k);
-            send_back(ReturnsMsg {
-                host: me.host,
-                trainer_session: r.trainer_session,
-                batch: r.batch,
-                part: r.part,
-                outcome: PartOutcome::Done(
-                    returns
-                        .iter()
-                        .map(|e| WireReturn {
-                            returns: e.returns[..r.levels].to_vec(),
-                            steps: e.steps,
-                            flags: e.flags,
-                            success: e.success,
-                            nmi: e.nmi,
-                        })
-                        .collect(),
-                ),
-                part_sent_unix_ns: r.part_sent_unix_ns,
-                recv_unix_ns: r.recv_unix_ns,
-                sent_unix_ns: wire::unix_ns(),
-            })?;
+            let done = returns
+                .iter()
+                .map(|e| WireReturn {
+                    returns: e.returns[..levels].to_vec(),
+                    steps: e.steps,
+                    flags: e.flags,
+                    success: e.success,
+                    nmi: e.nmi,
+                })
+                .collect();
+            send_back(running.remove(k).of.reply(me.host, PartOutcome::Done(done)))?;
         }
     }
-}
-
-fn runner_levels(runner: &IpcRunner) -> usize {
-    runner.batch_header(Phase::Train).num_levels as usize
 }
 
 /// The part's parameter sets (the leading evaluation's means first), from

@@ -51,6 +51,15 @@ pub struct IpcRunner {
     last_reap: Instant,
 }
 
+/// Why a batch in flight is sent again.
+#[derive(Clone, Copy)]
+enum Resend {
+    /// No policy acknowledged it within [`ACK_TIMEOUT`].
+    NoAck,
+    /// The policy that had it went away, or another one said hello.
+    PolicyRestarted,
+}
+
 /// A batch sent to the policy and not answered yet.
 struct InFlight {
     ticket: u64,
@@ -276,7 +285,7 @@ impl IpcRunner {
                         }
                     }
                     for k in resend {
-                        self.resend(k, "policy_restarted")?;
+                        self.resend(k, Resend::PolicyRestarted)?;
                     }
                     continue;
                 }
@@ -334,9 +343,13 @@ impl IpcRunner {
                         f.acked_by.is_none() && f.sent_at.elapsed() > ACK_TIMEOUT
                     })
                     .collect();
-                let lost = !late.is_empty() && std::mem::take(&mut self.policy_lost);
+                let why = if !late.is_empty() && std::mem::take(&mut self.policy_lost) {
+                    Resend::PolicyRestarted
+                } else {
+                    Resend::NoAck
+                };
                 for k in late {
-                    self.resend(k, if lost { "policy_restarted" } else { "no_ack" })?;
+                    self.resend(k, why)?;
                 }
             }
             let now = Instant::now();
@@ -371,20 +384,20 @@ impl IpcRunner {
     }
 
     /// Sends batch `k` in flight again (`why`: for the log).
-    fn resend(&mut self, k: usize, why: &'static str) -> Result<(), IpcError> {
+    fn resend(&mut self, k: usize, why: Resend) -> Result<(), IpcError> {
         let mut h = self.in_flight[k].header;
         let g = h.generation;
         match why {
-            "no_ack" => tracing::warn!(
+            Resend::NoAck => tracing::warn!(
                 event = "resent",
-                why,
+                why = "no_ack",
                 generation = g,
                 "fgrl trainer: no policy process acknowledged generation {g} within {:.0} s; sending generation {g} again",
                 ACK_TIMEOUT.as_secs_f64(),
             ),
-            _ => tracing::warn!(
+            Resend::PolicyRestarted => tracing::warn!(
                 event = "resent",
-                why,
+                why = "policy_restarted",
                 generation = g,
                 "fgrl trainer: the policy process was restarted; sending generation {g} again",
             ),

@@ -3,11 +3,12 @@
 //! It knows the batches in hand (the trainer's parameter sets and which of
 //! their episode jobs are done: usually one; a worker host of `fgrl cluster`
 //! queues the next part of a generation behind the one running, so that the
-//! slots freed by its last episodes take the next part's at once), the simulator links (seat, slots, which job each
-//! slot runs, whether an action batch is out and since when) and the rules:
-//! who may join and on which seat, how jobs are spread over free links,
-//! which jobs run again when a link is lost, when a link has timed out,
-//! when a new trainer batch replaces the one in hand, when a batch is done.
+//! slots freed by its last episodes take the next part's at once), the
+//! simulator links (seat, slots, which job each slot runs, whether an action
+//! batch is out and since when) and the rules: who may join and on which
+//! seat, how jobs are spread over free links, which jobs run again when a
+//! link is lost, when a link has timed out, when a new trainer batch queues
+//! and when it replaces the ones in hand, when a batch is done.
 //!
 //! It takes events, each with the time `now` (a [`Duration`] since any fixed
 //! origin: the drivers pass a monotonic clock, the tests a fake one), and
