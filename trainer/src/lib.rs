@@ -18,4 +18,4 @@ pub use population::{
     Covariance, Generation, InitialMean, OptimizationMode, OptimizerConfig, PopulationTrainer,
     TrainerError, TrainerState,
 };
-pub use recipe::SamplingRecipe;
+pub use recipe::{CandidateRebuild, SamplingRecipe};

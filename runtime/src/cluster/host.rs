@@ -22,7 +22,7 @@ use std::time::{Duration, Instant};
 
 use fgrl_ipc::protocol::{random_id, ParamsHeader, Phase};
 use fgrl_ipc::RunNode;
-use fgrl_trainer::SamplingRecipe;
+use fgrl_trainer::CandidateRebuild;
 use iceoryx2_bb_posix::signal::SignalHandler;
 use zenoh::qos::CongestionControl;
 use zenoh::sample::SampleKind;
@@ -174,13 +174,6 @@ enum Incoming {
     Part(Box<PartMsg>, u64),
     TrainerGone,
     Bye,
-}
-
-/// The candidates of the last recipe received.
-struct RecipeCache {
-    generation: u64,
-    means: Vec<Vec<f32>>,
-    candidates: Vec<Vec<Vec<f32>>>,
 }
 
 /// Serves parts until the trainer says the run is over (Ok) or a signal
@@ -347,7 +340,10 @@ fn serve_loop(
     // when it has none.
     let mut trainer: Option<u64> = None;
     let mut alone_since = Some(Instant::now());
-    let mut cache: Option<RecipeCache> = None;
+    // The last recipe received. It rebuilds the candidates of this host's
+    // parts only: rebuilding all λ of every generation cost each host more
+    // CPU than its zenoh traffic.
+    let mut cache: Option<CandidateRebuild> = None;
     // The session the host's policy sees: one per join, so that the parts
     // of one trainer queue behind each other there and a new join's parts
     // replace whatever an earlier one left.
@@ -457,46 +453,38 @@ fn serve_loop(
 /// when they cannot be had.
 fn part_sets(
     m: &PartMsg,
-    cache: &mut Option<RecipeCache>,
+    cache: &mut Option<CandidateRebuild>,
 ) -> Result<Vec<Vec<Vec<f32>>>, PartOutcome> {
     let (first, n) = (m.first_set as usize, m.num_sets as usize);
     match &m.params {
         PartParams::Explicit { sets } => Ok(sets.clone()),
         PartParams::Recipe { recipe, hash } => {
             if let Some(r) = recipe {
-                *cache = Some(rebuild(r));
+                *cache = Some(CandidateRebuild::new((**r).clone()));
             }
-            let Some(c) = cache.as_ref().filter(|c| c.generation == m.generation) else {
+            let Some(c) = cache.as_mut().filter(|c| c.generation() == m.generation) else {
                 return Err(PartOutcome::Failed(format!(
                     "no recipe of generation {} on this host",
                     m.generation
                 )));
             };
-            if first + n > c.candidates.len() {
+            let Some(candidates) = c.take(first..first + n) else {
                 return Err(PartOutcome::Failed(format!(
                     "sets {first}..{} of a generation of {}",
                     first + n,
-                    c.candidates.len()
+                    c.population()
                 )));
-            }
+            };
             let sets: Vec<Vec<Vec<f32>>> = (m.lead_eval > 0)
-                .then(|| c.means.clone())
+                .then(|| c.means())
                 .into_iter()
-                .chain(c.candidates[first..first + n].iter().cloned())
+                .chain(candidates)
                 .collect();
             if wire::hash_sets(&sets) != *hash {
                 return Err(PartOutcome::RecipeMismatch);
             }
             Ok(sets)
         }
-    }
-}
-
-fn rebuild(r: &SamplingRecipe) -> RecipeCache {
-    RecipeCache {
-        generation: r.generation,
-        means: r.means(),
-        candidates: r.candidates(),
     }
 }
 
@@ -514,7 +502,7 @@ enum Started {
 /// gives up on ends the worker (its supervisor starts it again).
 fn start_part(
     m: &PartMsg,
-    cache: &mut Option<RecipeCache>,
+    cache: &mut Option<CandidateRebuild>,
     runner: &mut IpcRunner,
     local_session: u64,
 ) -> Result<Started, ClusterError> {

@@ -21,7 +21,8 @@ use serde::{Deserialize, Serialize};
 use fgrl_trainer::SamplingRecipe;
 
 /// Goes up with any change of meaning or layout of a message here.
-pub(crate) const CLUSTER_PROTOCOL: u32 = 1;
+/// 2: [`hash_sets`] hashes words, not bytes.
+pub(crate) const CLUSTER_PROTOCOL: u32 = 2;
 
 /// Where hosts ask to join.
 pub(crate) const JOIN_KEY: &str = "fgrl/cluster/join";
@@ -223,16 +224,27 @@ pub fn decode<T: for<'de> Deserialize<'de>>(b: &[u8]) -> Result<T, String> {
     rmp_serde::from_slice(b).map_err(|e| format!("undecodable cluster message: {e}"))
 }
 
-/// FNV-1a over the bits of every value of `sets`, in order.
+/// A hash of the bits of every value of `sets`, in order, and of each
+/// level's length: a multiply-rotate step per 64-bit word (two values).
+/// Each step is a bijection of the state, so a set that differs in one word
+/// always hashes differently; byte-wise FNV-1a cost the trainer and each host
+/// a few ms a generation at Walker's 813k values.
 pub(crate) fn hash_sets<'a>(sets: impl IntoIterator<Item = &'a Vec<Vec<f32>>>) -> u64 {
+    const K: u64 = 0x9e37_79b9_7f4a_7c15;
+    let step = |h: u64, w: u64| (h ^ w).wrapping_mul(K).rotate_left(27);
     let mut h: u64 = 0xcbf2_9ce4_8422_2325;
     for set in sets {
         for level in set {
-            for v in level {
-                for b in v.to_bits().to_le_bytes() {
-                    h ^= b as u64;
-                    h = h.wrapping_mul(0x0100_0000_01b3);
-                }
+            h = step(h, level.len() as u64);
+            let mut pairs = level.chunks_exact(2);
+            for p in &mut pairs {
+                h = step(
+                    h,
+                    u64::from(p[0].to_bits()) | u64::from(p[1].to_bits()) << 32,
+                );
+            }
+            if let [last] = pairs.remainder() {
+                h = step(h, u64::from(last.to_bits()));
             }
         }
     }
@@ -353,8 +365,15 @@ mod tests {
         assert_eq!(decode::<ReturnsMsg>(&encode(&m)).unwrap(), m);
         assert!(decode::<ReturnsMsg>(b"junk").is_err());
         assert_eq!(host_of_alive(&alive_key("r", 0xabc)), Some(0xabc));
-        let a = vec![vec![vec![1.0f32, 2.0]]];
-        let b = vec![vec![vec![1.0f32, 2.5]]];
-        assert_ne!(hash_sets(&a), hash_sets(&b));
+        let a = vec![vec![vec![1.0f32, 2.0, 3.0]]];
+        for (i, j) in [(0, 0), (0, 1), (0, 2)] {
+            let mut b = a.clone();
+            b[i][0][j] = f32::from_bits(b[i][0][j].to_bits() ^ 1);
+            assert_ne!(hash_sets(&a), hash_sets(&b), "value {j}");
+        }
+        // The same values split into other levels are other sets.
+        let split = vec![vec![vec![1.0f32], vec![2.0, 3.0]]];
+        assert_ne!(hash_sets(&a), hash_sets(&split));
+        assert_eq!(hash_sets(&a), hash_sets(&a.clone()));
     }
 }

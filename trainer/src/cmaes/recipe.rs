@@ -6,7 +6,7 @@ use rand_chacha::ChaCha8Rng;
 use rand_distr::StandardNormal;
 use serde::{Deserialize, Serialize};
 
-use super::sep::SepCov;
+use super::sep::{sample_point, SepCov};
 
 /// The distribution a separable CMA-ES sampled one generation from, and its
 /// random stream as `ask` found it. [`SepRecipe::candidates`] draws the same
@@ -39,6 +39,25 @@ impl SepRecipe {
         let mut out = vec![vec![0.0; n]; self.population];
         cov.sample(&z, &self.mean, self.sigma, &mut out);
         out
+    }
+
+    /// Draws the standard normals of `count` candidates from `rng` (a clone
+    /// of [`Self::rng`] moved along by earlier draws) and drops them.
+    pub fn skip(&self, rng: &mut ChaCha8Rng, count: usize) {
+        for _ in 0..count * self.mean.len() {
+            let _: f64 = rng.sample(StandardNormal);
+        }
+    }
+
+    /// Draws the next candidate from `rng` into `out`, cast to `f32` as the
+    /// trainer casts `ask`'s: the draws and the arithmetic of
+    /// [`Self::candidates`] without its `f64` copies.
+    pub fn draw_f32(&self, rng: &mut ChaCha8Rng, out: &mut [f32]) {
+        debug_assert_eq!(out.len(), self.mean.len());
+        for ((x, &m), &d) in out.iter_mut().zip(&self.mean).zip(&self.d) {
+            let z: f64 = rng.sample(StandardNormal);
+            *x = sample_point(m, self.sigma, d, z) as f32;
+        }
     }
 }
 

@@ -12,6 +12,13 @@ pub(crate) struct SepCov {
     zsq: Vec<f64>,
 }
 
+/// One coordinate of a candidate, `m + σ (d z)`: the one expression `ask`
+/// and a recipe's rebuild both evaluate, so that they agree bit for bit.
+#[inline(always)]
+pub(crate) fn sample_point(m: f64, sigma: f64, d: f64, z: f64) -> f64 {
+    m + sigma * (d * z)
+}
+
 impl SepCov {
     pub fn new(n: usize) -> Self {
         Self::from_parts(vec![1.0; n], vec![1.0; n])
@@ -30,8 +37,8 @@ impl SepCov {
     pub fn sample(&self, z: &[f64], mean: &[f64], sigma: f64, out: &mut [Vec<f64>]) {
         let n = mean.len();
         for (x, zi) in out.iter_mut().zip(z.chunks_exact(n)) {
-            for (((x, m), d), z) in x.iter_mut().zip(mean).zip(&self.d).zip(zi) {
-                *x = m + sigma * (d * z);
+            for (((x, &m), &d), &z) in x.iter_mut().zip(mean).zip(&self.d).zip(zi) {
+                *x = sample_point(m, sigma, d, z);
             }
         }
     }
