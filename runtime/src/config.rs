@@ -75,7 +75,9 @@ pub struct RunSection {
     /// Worker threads for episodes (0 = all cores).
     #[serde(default)]
     pub threads: usize,
-    /// Write a checkpoint every this many generations (and at the end / on Ctrl-C).
+    /// Write a checkpoint every this many generations (and at the end / on
+    /// Ctrl-C). One that took 0.5 s or more to write (a full covariance's)
+    /// is followed by the next only after 20 times that.
     #[serde(default = "one_u64")]
     pub checkpoint_every: u64,
 }

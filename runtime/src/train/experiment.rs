@@ -1,9 +1,10 @@
 //! [`Experiment`]: a training run bound to its run folder, one generation
 //! at a time (ask, episodes, tell, evaluation, metrics, checkpoint).
 
+use std::cell::Cell;
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicBool, Ordering};
-use std::time::Instant;
+use std::time::{Duration, Instant};
 
 use fgrl_policy::Policy;
 use fgrl_trainer::checkpoint::{write_atomic, CHECKPOINT_FORMAT};
@@ -43,6 +44,41 @@ pub struct Experiment {
     recorded: u64,
     /// TensorBoard events (`run.tensorboard`).
     events: Option<crate::tensorboard::EventWriter>,
+    /// When the last checkpoint was written and what it cost.
+    pace: Cell<CheckpointPace>,
+}
+
+/// A checkpoint that took at least this long to write is a large one (a
+/// full covariance: 744 MB at clustering (6, 10)); the small ones of most
+/// runs take milliseconds and are written as `run.checkpoint_every` says.
+const SLOW_CHECKPOINT: Duration = Duration::from_millis(500);
+
+/// After a large checkpoint, the next one due is skipped until this many
+/// times its cost has passed: checkpoints then take at most about 5 % of
+/// the run's time, whatever `run.checkpoint_every` says.
+const CHECKPOINT_SPACING: u32 = 20;
+
+/// When checkpoints are written: `run.checkpoint_every`, spaced out when
+/// they are large. The end of a run and a stop always write one.
+#[derive(Clone, Copy, Debug, Default)]
+struct CheckpointPace {
+    /// When the last one was written, and how long it took.
+    last: Option<(Instant, Duration)>,
+    /// Whether a skipped checkpoint was logged (once a run).
+    told: bool,
+}
+
+impl CheckpointPace {
+    /// Whether a checkpoint that `run.checkpoint_every` makes due is written
+    /// at `now`.
+    fn due(&self, now: Instant) -> bool {
+        match self.last {
+            Some((at, cost)) if cost >= SLOW_CHECKPOINT => {
+                now.saturating_duration_since(at) >= cost * CHECKPOINT_SPACING
+            }
+            _ => true,
+        }
+    }
 }
 
 /// A generation's evaluation of the means.
@@ -148,6 +184,7 @@ impl Experiment {
             prefetched: None,
             recorded: 0,
             events: None,
+            pace: Cell::new(CheckpointPace::default()),
         };
         if exp.config.run.tensorboard {
             exp.events = Some(
@@ -207,6 +244,7 @@ impl Experiment {
             prefetched: None,
             recorded: ck.generation,
             events: None,
+            pace: Cell::new(CheckpointPace::default()),
         };
         if exp.config.run.tensorboard {
             // Rewritten from the rows kept: redone generations appear once.
@@ -512,8 +550,21 @@ impl Experiment {
             .generation()
             .is_multiple_of(self.config.run.checkpoint_every)
         {
-            self.save_checkpoint()?;
-            self.write_status("running")?;
+            let mut pace = self.pace.get();
+            if pace.due(Instant::now()) {
+                self.save_checkpoint()?;
+                self.write_status("running")?;
+            } else if !pace.told {
+                let (_, cost) = pace.last.expect("a large checkpoint was written");
+                tracing::info!(
+                    seconds = cost.as_secs_f64(),
+                    "fgrl: the checkpoint took {:.1} s to write; it is written at most every {:.0} s from now on (and at the end)",
+                    cost.as_secs_f64(),
+                    (cost * CHECKPOINT_SPACING).as_secs_f64()
+                );
+                pace.told = true;
+                self.pace.set(pace);
+            }
         }
         Ok(rec)
     }
@@ -549,7 +600,11 @@ impl Experiment {
             trainer: self.trainer.state(),
             progress: self.progress.clone(),
         };
+        let t0 = Instant::now();
         self.checkpointer.save(&ck)?;
+        let mut pace = self.pace.get();
+        pace.last = Some((Instant::now(), t0.elapsed()));
+        self.pace.set(pace);
         Ok(())
     }
 
@@ -564,5 +619,29 @@ impl Experiment {
             error: None,
         };
         write_status(&self.run_dir, &s)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn small_checkpoints_are_always_due_and_large_ones_are_spaced_out() {
+        let t0 = Instant::now();
+        let at = |ms: u64| t0 + Duration::from_millis(ms);
+        assert!(CheckpointPace::default().due(t0), "the first");
+        let small = CheckpointPace {
+            last: Some((t0, Duration::from_millis(30))),
+            told: false,
+        };
+        assert!(small.due(t0), "a small one does not space the next");
+        let large = CheckpointPace {
+            last: Some((t0, Duration::from_secs(2))),
+            told: false,
+        };
+        assert!(!large.due(at(1_000)));
+        assert!(!large.due(at(39_999)));
+        assert!(large.due(at(40_000)), "20 times its cost later");
     }
 }
