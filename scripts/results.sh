@@ -20,6 +20,7 @@ declare -A dest=(
     [clustering-n40]=results/clustering/n40
     [probe-fds-cut]=results/clustering/probe-fds-cut
     [probe-b6-population]=results/clustering/probe-b6-population
+    [probe-b6-full-cov]=results/clustering/probe-b6-full-cov
     [mujoco-fgnn]=results/mujoco/fgnn
     [walker-comparison]=results/mujoco/walker-comparison
     [probe-walker-reward]=results/mujoco/probe-walker-reward
