@@ -26,25 +26,12 @@ pub struct SamplingRecipe {
 }
 
 impl SamplingRecipe {
-    /// `candidates[k][l]`, bit-identical to the generation's `ask`.
+    /// `candidates[k][l]`, bit-identical to the generation's `ask`: all λ of
+    /// a [`CandidateRebuild`].
     pub fn candidates(&self) -> Vec<Vec<Vec<f32>>> {
-        let lambda = self.optimizers.first().map_or(0, |o| o.population);
-        let mut out = vec![Vec::with_capacity(self.level_sizes.len()); lambda];
-        match self.mode {
-            OptimizationMode::PerLevel => {
-                for opt in &self.optimizers {
-                    for (k, x) in opt.candidates().iter().enumerate() {
-                        out[k].push(x.iter().map(|&v| v as f32).collect());
-                    }
-                }
-            }
-            OptimizationMode::Joint => {
-                for (k, x) in self.optimizers[0].candidates().iter().enumerate() {
-                    out[k] = split(x, &self.level_sizes);
-                }
-            }
-        }
-        out
+        let mut all = CandidateRebuild::new(self.clone());
+        let lambda = all.population();
+        all.take(0..lambda).expect("0..λ is within λ")
     }
 
     /// The means the generation was sampled around, per level, as
