@@ -5,8 +5,10 @@
 //! second (one step = `frame_skip` calls of `mj_step`), measured on the
 //! *same* episodes so the ratios compare like with like. Each thread first
 //! records a workload: training episodes for `--seconds / 3` (their seeds and
-//! actions, with the optimiser's initial means). Then it runs, in turn and
-//! [`REPEATS`] times over:
+//! actions, with the optimiser's initial means). Then it runs each recorded
+//! episode through three loops, one after the other and [`REPEATS`] times
+//! over, before it goes on to the next episode (so a slow spell of a shared
+//! machine, which lasts longer than an episode, slows the three alike):
 //! 1. `train_<model>`: the training inner loop ([`Slot::run_episode`](crate::rollout::Slot::run_episode):
 //!    the model's forward pass, the environment step with observations, the
 //!    intrinsic reward) on the workload's seeds;
@@ -51,11 +53,13 @@ pub(crate) fn mujoco_suite(opts: &ClusteringBench, log: &mut BenchLog) -> anyhow
 #[cfg(feature = "mujoco")]
 mod imp {
     use std::path::PathBuf;
+    use std::sync::Arc;
     use std::time::Instant;
 
     use anyhow::bail;
 
     use fgrl_policy::{Policy, RewardConfig};
+    use fgrl_sim::mujoco::mujoco_rs::prelude::{MjData, MjModel};
     use fgrl_sim::mujoco::ModularMujocoEnv;
     use fgrl_sim::Env;
 
@@ -76,9 +80,18 @@ mod imp {
     }
 
     /// One run of a loop over the workload: wall seconds and each step's seconds.
+    #[derive(Default)]
     struct Timing {
         wall: f64,
         steps: Vec<f64>,
+    }
+
+    impl Timing {
+        /// One more episode, begun at `start`, with its steps' seconds.
+        fn add(&mut self, start: Instant, steps: Vec<f64>) {
+            self.wall += start.elapsed().as_secs_f64();
+            self.steps.extend(steps);
+        }
     }
 
     /// Per thread and loop: the first run's wall seconds and the per-step best times.
@@ -176,11 +189,29 @@ mod imp {
                     let reward = &config.reward;
                     let workload =
                         record(&mut slot, &policy, &params, reward, w, opts.seconds / 3.0);
+                    // Per repeat: the train, env and raw loops' timings.
+                    let mut repeats: Vec<[Timing; 3]> =
+                        (0..REPEATS).map(|_| Default::default()).collect();
+                    let mut env_copy = env.clone();
+                    let mut raw = RawReplay::new(env, frame_skip);
+                    // One episode at a time through all three loops, each
+                    // repeated: a slow spell of the shared machine then
+                    // slows the three alike instead of one of them.
+                    for ep in &workload {
+                        for [train, env_loop, raw_loop] in &mut repeats {
+                            let t = Instant::now();
+                            train.add(t, time_train(&mut slot, &policy, &params, reward, ep));
+                            let t = Instant::now();
+                            env_loop.add(t, replay_env(&mut env_copy, ep));
+                            let t = Instant::now();
+                            raw_loop.add(t, raw.replay(ep));
+                        }
+                    }
                     let mut runs: [Vec<Timing>; 3] = Default::default();
-                    for _ in 0..REPEATS {
-                        runs[0].push(time_train(&mut slot, &policy, &params, reward, &workload));
-                        runs[1].push(replay_env(env, &workload));
-                        runs[2].push(replay_raw(env, frame_skip, &workload));
+                    for rep in repeats {
+                        for (run, timing) in runs.iter_mut().zip(rep) {
+                            run.push(timing);
+                        }
                     }
                     let n = runs[0][0].steps.len();
                     if let Some(bad) = runs.iter().flatten().find(|r| r.steps.len() != n) {
@@ -268,91 +299,89 @@ mod imp {
         episodes
     }
 
-    /// The training inner loop on the workload's seeds; a step's time runs
-    /// from one view of the episode to the next (act, env step, intrinsic reward).
+    /// One episode of the training inner loop, on the workload's seed: each
+    /// step's seconds, from one view of the episode to the next (act, env
+    /// step, intrinsic reward).
     fn time_train(
         slot: &mut Slot,
         policy: &Policy,
         params: &[&[f32]],
         reward: &RewardConfig,
-        workload: &[Episode],
-    ) -> Timing {
+        ep: &Episode,
+    ) -> Vec<f64> {
         let mut steps = Vec::new();
-        let start = Instant::now();
-        for ep in workload {
-            let mut last = Instant::now();
-            slot.run_episode_observed(policy, params, reward, ep.seed, |v| {
-                let now = Instant::now();
-                if v.step.is_some() {
-                    steps.push((now - last).as_secs_f64());
-                }
-                last = now;
-            });
-        }
-        Timing {
-            wall: start.elapsed().as_secs_f64(),
-            steps,
-        }
+        let mut last = Instant::now();
+        slot.run_episode_observed(policy, params, reward, ep.seed, |v| {
+            let now = Instant::now();
+            if v.step.is_some() {
+                steps.push((now - last).as_secs_f64());
+            }
+            last = now;
+        });
+        steps
     }
 
-    fn replay_env(proto: &ModularMujocoEnv, workload: &[Episode]) -> Timing {
-        let mut env = proto.clone();
+    /// One episode's recorded actions through [`Env::step`]: each step's seconds.
+    fn replay_env(env: &mut ModularMujocoEnv, ep: &Episode) -> Vec<f64> {
         let spec = env.spec().clone();
         let (mut obs, width) = (vec![0.0; spec.obs_len()], spec.action_len());
         let mut steps = Vec::new();
-        let start = Instant::now();
-        for ep in workload {
-            env.reset(ep.seed, &mut obs);
-            for a in ep.actions.chunks_exact(width) {
-                let t = Instant::now();
-                let done = env.step(a, &mut obs).done();
-                steps.push(t.elapsed().as_secs_f64());
-                if done {
-                    break;
-                }
+        env.reset(ep.seed, &mut obs);
+        for a in ep.actions.chunks_exact(width) {
+            let t = Instant::now();
+            let done = env.step(a, &mut obs).done();
+            steps.push(t.elapsed().as_secs_f64());
+            if done {
+                break;
             }
         }
-        Timing {
-            wall: start.elapsed().as_secs_f64(),
-            steps,
-        }
+        steps
     }
 
-    fn replay_raw(proto: &ModularMujocoEnv, frame_skip: usize, workload: &[Episode]) -> Timing {
-        // The environment's reset states (noise drawn from each seed), outside the clock.
-        let mut resetter = proto.clone();
-        let mut obs = vec![0.0; proto.spec().obs_len()];
-        let starts: Vec<(Vec<f64>, Vec<f64>)> = workload
-            .iter()
-            .map(|ep| {
-                resetter.reset(ep.seed, &mut obs);
-                (resetter.qpos().to_vec(), resetter.qvel().to_vec())
-            })
-            .collect();
-        let mut data = proto.data().clone();
-        let nodes = proto.actuator_nodes().to_vec();
-        let width = proto.spec().action_len();
-        let mut steps = Vec::new();
-        let start = Instant::now();
-        for (ep, (qpos, qvel)) in workload.iter().zip(&starts) {
+    /// The recorded actions written to `ctrl` of a bare `MjData`, from the
+    /// environment's reset states.
+    struct RawReplay {
+        resetter: ModularMujocoEnv,
+        obs: Vec<f32>,
+        data: MjData<Arc<MjModel>>,
+        nodes: Vec<usize>,
+        width: usize,
+        frame_skip: usize,
+    }
+
+    impl RawReplay {
+        fn new(proto: &ModularMujocoEnv, frame_skip: usize) -> Self {
+            RawReplay {
+                resetter: proto.clone(),
+                obs: vec![0.0; proto.spec().obs_len()],
+                data: proto.data().clone(),
+                nodes: proto.actuator_nodes().to_vec(),
+                width: proto.spec().action_len(),
+                frame_skip,
+            }
+        }
+
+        /// One episode: each step's seconds (the reset outside the clock).
+        fn replay(&mut self, ep: &Episode) -> Vec<f64> {
+            // The environment's reset state (noise drawn from the seed).
+            self.resetter.reset(ep.seed, &mut self.obs);
+            let data = &mut self.data;
             data.reset();
-            data.qpos_mut().copy_from_slice(qpos);
-            data.qvel_mut().copy_from_slice(qvel);
+            data.qpos_mut().copy_from_slice(self.resetter.qpos());
+            data.qvel_mut().copy_from_slice(self.resetter.qvel());
             data.forward();
-            for a in ep.actions.chunks_exact(width) {
+            let mut steps = Vec::new();
+            for a in ep.actions.chunks_exact(self.width) {
                 let t = Instant::now();
-                for (c, &node) in data.ctrl_mut().iter_mut().zip(&nodes) {
+                for (c, &node) in data.ctrl_mut().iter_mut().zip(&self.nodes) {
                     *c = f64::from(a[node]);
                 }
-                for _ in 0..frame_skip {
+                for _ in 0..self.frame_skip {
                     data.step();
                 }
                 steps.push(t.elapsed().as_secs_f64());
             }
-        }
-        Timing {
-            wall: start.elapsed().as_secs_f64(),
-            steps,
+            steps
         }
     }
 }
