@@ -44,6 +44,8 @@ pub enum Covariance {
     Separable,
     /// Full covariance, lazily decomposed off the critical path.
     Full,
+    /// No covariance learning, σ only (see [`CovarianceModel::Isotropic`]).
+    Isotropic,
 }
 
 /// The `[optimizer]` table of a run config.
@@ -153,6 +155,7 @@ impl PopulationTrainer {
         let model = match config.covariance {
             Covariance::Separable => CovarianceModel::Separable,
             Covariance::Full => CovarianceModel::Full,
+            Covariance::Isotropic => CovarianceModel::Isotropic,
         };
         let dims: Vec<usize> = match config.mode {
             OptimizationMode::PerLevel => level_sizes.clone(),

@@ -167,6 +167,51 @@ fn sep_rosenbrock_matches_pycma_and_is_slower_than_full() {
     assert!(ours > 3.0 * full, "sep {ours} vs full {full} on Rosenbrock");
 }
 
+#[test]
+fn isotropic_learns_no_covariance_and_is_beaten_on_the_ellipsoid() {
+    let iso = CovarianceModel::Isotropic;
+    // σ alone solves the sphere about as fast as the separable model...
+    let ours = median_evals(iso, sphere, 10, 0.5, 20_000, 7);
+    let sep = median_evals(SEP, sphere, 10, 0.5, 20_000, 7);
+    assert!(
+        (0.6..=1.5).contains(&(ours / sep)),
+        "isotropic sphere {ours} against separable {sep}"
+    );
+    // ...but not an ill-conditioned ellipsoid, which needs the diagonal:
+    // after the same 600 generations it is far behind.
+    let after = |model| {
+        let mut cfg = CmaConfig::new(10, 0.5, 11);
+        cfg.model = model;
+        let mut es = CmaEs::new(cfg, vec![1.0; 10]).unwrap();
+        for _ in 0..600 {
+            let f: Vec<f64> = es.ask().iter().map(|x| ellipsoid(x)).collect();
+            es.tell(&f).unwrap();
+        }
+        es.best().unwrap().0
+    };
+    let (ours, sep) = (after(iso), after(SEP));
+    assert!(
+        ours > 1e3 * sep,
+        "isotropic {ours:e} vs separable {sep:e} on the ellipsoid"
+    );
+    // The search distribution stays round: every coordinate's std is σ.
+    let mut cfg = CmaConfig::new(6, 0.3, 3);
+    cfg.model = iso;
+    let mut es = CmaEs::new(cfg, vec![1.0; 6]).unwrap();
+    for _ in 0..30 {
+        let f: Vec<f64> = es.ask().iter().map(|x| ellipsoid(x)).collect();
+        es.tell(&f).unwrap();
+    }
+    let stds = es.stds();
+    assert!(
+        stds.iter().all(|s| (s / stds[0] - 1.0).abs() < 1e-12),
+        "{stds:?}"
+    );
+    // It resumes exactly, like the other models.
+    let mut again = CmaEs::from_state(es.state()).unwrap();
+    assert_eq!(again.ask(), es.ask());
+}
+
 // ---------------------------------------------------------------------------
 // Argument errors.
 // ---------------------------------------------------------------------------

@@ -1,9 +1,11 @@
 //! CMA-ES (minimisation) with an ask/tell interface and an exactly resumable,
 //! serialisable state.
 //!
-//! Two covariance models:
+//! Three covariance models:
 //! - [`CovarianceModel::Separable`] (default): diagonal covariance, O(n) time
 //!   and memory per candidate (Ros & Hansen 2008, learning rates × (n + 2)/3).
+//! - [`CovarianceModel::Isotropic`]: no covariance learning, σ only (the
+//!   separable model's sampling with the diagonal held at 1).
 //! - [`CovarianceModel::Full`]: full covariance with active (negative-weight)
 //!   update after Hansen's tutorial. The O(n³) eigendecomposition is done
 //!   lazily, on a background thread: it is started at the end of a `tell` and
@@ -67,6 +69,14 @@ pub enum CovarianceModel {
     Separable,
     /// Full covariance (active CMA-ES), O(n²) memory.
     Full,
+    /// No covariance learning: C stays I and only σ adapts (a (μ/μ_w, λ)
+    /// evolution strategy with cumulative step-size adaptation). At the
+    /// dimensions of fgrl's levels (thousands) the full model's learning
+    /// rates, ~2/n² and ~2μ_eff/n², leave C nearly I for thousands of
+    /// generations, so this is what the full model does there at the
+    /// separable model's cost; it tells apart what the separable model's
+    /// faster diagonal learning does.
+    Isotropic,
 }
 
 /// Optimiser configuration.
@@ -191,7 +201,9 @@ impl CmaEs {
             return Err(CmaError::NonFiniteMean { index, value });
         }
         let cov = match config.model {
-            CovarianceModel::Separable => Cov::Sep(sep::SepCov::new(n)),
+            CovarianceModel::Separable | CovarianceModel::Isotropic => {
+                Cov::Sep(sep::SepCov::new(n))
+            }
             CovarianceModel::Full => Cov::Full(Box::new(full::FullCov::new(n, config.population))),
         };
         let rng = ChaCha8Rng::seed_from_u64(config.seed);

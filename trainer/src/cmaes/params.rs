@@ -87,9 +87,14 @@ impl Params {
                 let c1 = (c1_full * factor).min(1.0);
                 (c1, (cmu_full * factor).min(1.0 - c1))
             }
+            CovarianceModel::Isotropic => {
+                weights[mu..].iter_mut().for_each(|w| *w = 0.0);
+                (0.0, 0.0)
+            }
         };
         let weight_sum = weights.iter().sum();
         let chi_n = n.sqrt() * (1.0 - 1.0 / (4.0 * n) + 1.0 / (21.0 * n * n));
+        // Infinite (never) without covariance learning; only the full model reads it.
         let eigen_interval = 1.0 / ((c1 + cmu) * n * 10.0);
         Self {
             mu,

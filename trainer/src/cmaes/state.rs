@@ -168,7 +168,7 @@ pub(super) fn restore(s: CmaState) -> Result<CmaEs, CmaError> {
         check_len("best x", b.x.len(), n)?;
     }
     let cov = match (s.covariance, s.config.model) {
-        (CovState::Separable { c, d }, CovarianceModel::Separable) => {
+        (CovState::Separable { c, d }, CovarianceModel::Separable | CovarianceModel::Isotropic) => {
             check_len("diagonal covariance", c.len(), n)?;
             check_len("diagonal scale", d.len(), n)?;
             Cov::Sep(SepCov::from_parts(c, d))
