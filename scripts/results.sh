@@ -21,6 +21,7 @@ declare -A dest=(
     [probe-fds-cut]=results/clustering/probe-fds-cut
     [probe-b6-population]=results/clustering/probe-b6-population
     [probe-b6-full-cov]=results/clustering/probe-b6-full-cov
+    [probe-b6-isotropic]=results/clustering/probe-b6-isotropic
     [mujoco-fgnn]=results/mujoco/fgnn
     [walker-comparison]=results/mujoco/walker-comparison
     [probe-walker-reward]=results/mujoco/probe-walker-reward
