@@ -22,6 +22,7 @@ declare -A dest=(
     [probe-b6-population]=results/clustering/probe-b6-population
     [probe-b6-full-cov]=results/clustering/probe-b6-full-cov
     [probe-b6-isotropic]=results/clustering/probe-b6-isotropic
+    [probe-isotropic-fds]=results/clustering/probe-isotropic-fds
     [mujoco-fgnn]=results/mujoco/fgnn
     [walker-comparison]=results/mujoco/walker-comparison
     [probe-walker-reward]=results/mujoco/probe-walker-reward
