@@ -25,6 +25,7 @@ declare -A dest=(
     [probe-isotropic-fds]=results/clustering/probe-isotropic-fds
     [probe-fds-init]=results/clustering/probe-fds-init
     [probe-fds-intrinsic]=results/clustering/probe-fds-intrinsic
+    [probe-fds-sigma]=results/clustering/probe-fds-sigma
     [mujoco-fgnn]=results/mujoco/fgnn
     [walker-comparison]=results/mujoco/walker-comparison
     [probe-walker-reward]=results/mujoco/probe-walker-reward
