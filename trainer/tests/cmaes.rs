@@ -180,9 +180,7 @@ fn isotropic_learns_no_covariance_and_is_beaten_on_the_ellipsoid() {
     // ...but not an ill-conditioned ellipsoid, which needs the diagonal:
     // after the same 600 generations it is far behind.
     let after = |model| {
-        let mut cfg = CmaConfig::new(10, 0.5, 11);
-        cfg.model = model;
-        let mut es = CmaEs::new(cfg, vec![1.0; 10]).unwrap();
+        let mut es = CmaEs::new(config(model, 10, 11), vec![1.0; 10]).unwrap();
         for _ in 0..600 {
             let f: Vec<f64> = es.ask().iter().map(|x| ellipsoid(x)).collect();
             es.tell(&f).unwrap();
@@ -195,9 +193,7 @@ fn isotropic_learns_no_covariance_and_is_beaten_on_the_ellipsoid() {
         "isotropic {ours:e} vs separable {sep:e} on the ellipsoid"
     );
     // The search distribution stays round: every coordinate's std is σ.
-    let mut cfg = CmaConfig::new(6, 0.3, 3);
-    cfg.model = iso;
-    let mut es = CmaEs::new(cfg, vec![1.0; 6]).unwrap();
+    let mut es = CmaEs::new(config(iso, 6, 3), vec![1.0; 6]).unwrap();
     for _ in 0..30 {
         let f: Vec<f64> = es.ask().iter().map(|x| ellipsoid(x)).collect();
         es.tell(&f).unwrap();
@@ -207,9 +203,6 @@ fn isotropic_learns_no_covariance_and_is_beaten_on_the_ellipsoid() {
         stds.iter().all(|s| (s / stds[0] - 1.0).abs() < 1e-12),
         "{stds:?}"
     );
-    // It resumes exactly, like the other models.
-    let mut again = CmaEs::from_state(es.state()).unwrap();
-    assert_eq!(again.ask(), es.ask());
 }
 
 // ---------------------------------------------------------------------------
@@ -417,6 +410,14 @@ fn resume_is_exact_separable() {
     for k in [0, 1, 7, 30] {
         check_resume(SEP, 12, k, false);
         check_resume(SEP, 12, k, true);
+    }
+}
+
+#[test]
+fn resume_is_exact_isotropic() {
+    for k in [0, 1, 7, 30] {
+        check_resume(CovarianceModel::Isotropic, 12, k, false);
+        check_resume(CovarianceModel::Isotropic, 12, k, true);
     }
 }
 
