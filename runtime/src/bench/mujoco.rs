@@ -103,18 +103,20 @@ mod imp {
     }
 
     impl Figures {
-        fn from_runs(runs: &[Timing]) -> Self {
-            let n = runs[0].steps.len();
+        /// From the repeats of one loop (the first gives the wall time).
+        fn from_runs<'a>(runs: impl Iterator<Item = &'a Timing> + Clone) -> Self {
+            let first = runs.clone().next().expect("at least one repeat");
+            let n = first.steps.len();
             let busy = (0..n)
                 .map(|i| {
-                    runs.iter()
+                    runs.clone()
                         .map(|r| r.steps[i])
                         .fold(f64::INFINITY, f64::min)
                 })
                 .sum();
             Figures {
                 steps: n as u64,
-                wall: runs[0].wall,
+                wall: first.wall,
                 busy,
             }
         }
@@ -192,7 +194,7 @@ mod imp {
                     // Per repeat: the train, env and raw loops' timings.
                     let mut repeats: Vec<[Timing; 3]> =
                         (0..REPEATS).map(|_| Default::default()).collect();
-                    let mut env_copy = env.clone();
+                    let mut env_replay = EnvReplay::new(env);
                     let mut raw = RawReplay::new(env, frame_skip);
                     // One episode at a time through all three loops, each
                     // repeated: a slow spell of the shared machine then
@@ -202,25 +204,19 @@ mod imp {
                             let t = Instant::now();
                             train.add(t, time_train(&mut slot, &policy, &params, reward, ep));
                             let t = Instant::now();
-                            env_loop.add(t, replay_env(&mut env_copy, ep));
+                            env_loop.add(t, env_replay.replay(ep));
                             let t = Instant::now();
                             raw_loop.add(t, raw.replay(ep));
                         }
                     }
-                    let mut runs: [Vec<Timing>; 3] = Default::default();
-                    for rep in repeats {
-                        for (run, timing) in runs.iter_mut().zip(rep) {
-                            run.push(timing);
-                        }
-                    }
-                    let n = runs[0][0].steps.len();
-                    if let Some(bad) = runs.iter().flatten().find(|r| r.steps.len() != n) {
+                    let n = repeats[0][0].steps.len();
+                    if let Some(bad) = repeats.iter().flatten().find(|r| r.steps.len() != n) {
                         bail!(
                             "{agent}: a replay took {} steps, the training loop {n}",
                             bad.steps.len()
                         );
                     }
-                    Ok(runs.map(|r| Figures::from_runs(&r)))
+                    Ok([0, 1, 2].map(|k| Figures::from_runs(repeats.iter().map(|r| &r[k]))))
                 });
                 let per_thread = per_thread.into_iter().collect::<anyhow::Result<Vec<_>>>()?;
                 let column =
@@ -321,21 +317,37 @@ mod imp {
         steps
     }
 
-    /// One episode's recorded actions through [`Env::step`]: each step's seconds.
-    fn replay_env(env: &mut ModularMujocoEnv, ep: &Episode) -> Vec<f64> {
-        let spec = env.spec().clone();
-        let (mut obs, width) = (vec![0.0; spec.obs_len()], spec.action_len());
-        let mut steps = Vec::new();
-        env.reset(ep.seed, &mut obs);
-        for a in ep.actions.chunks_exact(width) {
-            let t = Instant::now();
-            let done = env.step(a, &mut obs).done();
-            steps.push(t.elapsed().as_secs_f64());
-            if done {
-                break;
+    /// The recorded actions through [`Env::step`] (observations, reward,
+    /// termination; no policy).
+    struct EnvReplay {
+        env: ModularMujocoEnv,
+        obs: Vec<f32>,
+        width: usize,
+    }
+
+    impl EnvReplay {
+        fn new(proto: &ModularMujocoEnv) -> Self {
+            EnvReplay {
+                env: proto.clone(),
+                obs: vec![0.0; proto.spec().obs_len()],
+                width: proto.spec().action_len(),
             }
         }
-        steps
+
+        /// One episode: each step's seconds (the reset outside the clock).
+        fn replay(&mut self, ep: &Episode) -> Vec<f64> {
+            let mut steps = Vec::new();
+            self.env.reset(ep.seed, &mut self.obs);
+            for a in ep.actions.chunks_exact(self.width) {
+                let t = Instant::now();
+                let done = self.env.step(a, &mut self.obs).done();
+                steps.push(t.elapsed().as_secs_f64());
+                if done {
+                    break;
+                }
+            }
+            steps
+        }
     }
 
     /// The recorded actions written to `ctrl` of a bare `MjData`, from the
