@@ -16,6 +16,7 @@
 //! [processes.policy]
 //! threads = 1    # lanes of the policy process: lane k serves seats k, k + threads, ...
 //! pin = true     # with a lane per core: lane k and its simulators on CPU k
+//! batch_queue = 4  # parameter batches that may wait unread on the policy's channel
 //! [processes.trainer]
 //! policy_wait = 120   # seconds the trainer waits for a policy process
 //! ```
@@ -26,6 +27,8 @@ use fgrl_ipc::protocol::MAX_SLOTS;
 
 /// Most simulators (launched and external) one run can have.
 pub(crate) const MAX_SEATS: usize = 64;
+/// Most parameter batches `processes.policy.batch_queue` may let wait.
+pub(crate) const MAX_BATCH_QUEUE: usize = 256;
 use crate::config::processes::NOT_ARGV;
 pub use crate::config::processes::{
     ExternalCommand, ExternalTable, PolicyTable, ProcessesTable, SimTable, TrainerTable,
@@ -63,6 +66,12 @@ pub struct ProcessGraph {
     /// How long the trainer waits for a policy process, at start and
     /// whenever it went away (`processes.trainer.policy_wait`, default 120 s).
     pub policy_wait: Duration,
+    /// Parameter batches that may wait unread on the policy's `params`
+    /// channel (`processes.policy.batch_queue`, default 4): its depth, and
+    /// that of the `returns` channel ([`fgrl_ipc::channels::returns_ports`]).
+    /// The trainer sends one batch at a time; a worker host of `fgrl
+    /// cluster` queues many parts, and `fgrl host` sets this to fit them.
+    pub batch_queue: usize,
 }
 
 impl ProcessGraph {
@@ -173,6 +182,17 @@ impl ProcessGraph {
             1.0,
         )?);
         let policy_threads = count(policy.threads, "processes.policy.threads", 1, 1)?;
+        let batch_queue = count(
+            policy.batch_queue,
+            "processes.policy.batch_queue",
+            fgrl_ipc::protocol::service::SUBSCRIBER_MAX_BUFFER_SIZE as i64,
+            1,
+        )?;
+        if batch_queue > MAX_BATCH_QUEUE {
+            return Err(GraphError(format!(
+                "processes.policy.batch_queue = {batch_queue} exceeds {MAX_BATCH_QUEUE}"
+            )));
+        }
         let policy_wait = Duration::from_secs_f64(seconds(
             trainer.policy_wait,
             "processes.trainer.policy_wait",
@@ -191,6 +211,7 @@ impl ProcessGraph {
             max_restarts,
             restart_window,
             policy_wait,
+            batch_queue,
         })
     }
 }
@@ -213,6 +234,21 @@ mod tests {
             .try_into()
             .map_err(|e: toml::de::Error| crate::config::name_the_key(&e.to_string()))?;
         ProcessGraph::from_table(&c.processes).map_err(|e| e.to_string())
+    }
+
+    #[test]
+    fn the_policys_batch_queue_defaults_to_the_channel_depth_and_is_bounded() {
+        let base = "[processes.sim]\ncount = 1\nslots = 1\n";
+        assert_eq!(parse(base).unwrap().batch_queue, 4);
+        let deep = parse(&format!("{base}[processes.policy]\nbatch_queue = 40\n")).unwrap();
+        assert_eq!(deep.batch_queue, 40);
+        for (v, says) in [(0, "at least 1"), (257, "exceeds 256")] {
+            let e = parse(&format!("{base}[processes.policy]\nbatch_queue = {v}\n")).unwrap_err();
+            assert!(
+                e.contains("processes.policy.batch_queue") && e.contains(says),
+                "{e}"
+            );
+        }
     }
 
     #[test]

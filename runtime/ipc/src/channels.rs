@@ -23,11 +23,13 @@ pub const JOIN_RESEND: Duration = Duration::from_millis(250);
 pub const JOIN_CHANNEL_PORTS: Ports = Ports {
     senders: JOIN_PORTS,
     receivers: 1,
+    depth: crate::protocol::service::SUBSCRIBER_MAX_BUFFER_SIZE,
 };
 /// Ports of the `join/reply` channel (one policy, many simulators).
 pub const REPLY_CHANNEL_PORTS: Ports = Ports {
     senders: 1,
     receivers: JOIN_PORTS,
+    depth: crate::protocol::service::SUBSCRIBER_MAX_BUFFER_SIZE,
 };
 
 /// Name of a session channel (`"obs"` or `"act"`) of a seat:
@@ -45,4 +47,19 @@ pub fn policy_lane(policy_session: u64, k: usize) -> String {
 /// The channel the lanes of a policy process wake its control thread on.
 pub fn policy_control(policy_session: u64) -> String {
     format!("policy/{policy_session:016x}/control")
+}
+
+/// Ports of the `params` channel of a policy that may hold `queue` batches
+/// (`processes.policy.batch_queue`): the trainer side (or a worker host's
+/// worker, which queues a generation's parts there) may send that many
+/// before the policy reads one.
+pub const fn params_ports(queue: usize) -> Ports {
+    Ports::one_to_one_deep(queue)
+}
+
+/// Ports of the `returns` channel of a policy that may hold `queue`
+/// batches: a hello for each batch it takes and returns for each it
+/// finishes, and room for the liveness hellos in between.
+pub const fn returns_ports(queue: usize) -> Ports {
+    Ports::one_to_one_deep(2 * queue + 8)
 }

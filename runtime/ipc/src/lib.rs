@@ -35,5 +35,5 @@ pub mod seeds;
 pub use plane::{
     check_run_id, cleanup_dead_nodes, count_nodes, reap_dead_nodes, remove_run_files, run_config,
     woken, Element, Header, IpcError, Ports, Received, Receiver, RunNode, Sender, Svc, Waiter,
-    Wake, LIVENESS_TICK,
+    Wake, Wakeup, LIVENESS_TICK,
 };

@@ -13,6 +13,7 @@
 //!   SIGINT and SIGTERM end a blocked wait with [`IpcError::Stopped`].
 
 use std::fmt::Debug;
+use std::os::fd::AsRawFd;
 use std::time::{Duration, Instant};
 
 use iceoryx2::node::NodeView;
@@ -244,6 +245,11 @@ pub struct Ports {
     pub senders: usize,
     /// Subscribers (and listeners).
     pub receivers: usize,
+    /// Samples a subscriber's buffer holds before the oldest is dropped
+    /// (iceoryx2's `subscriber_max_buffer_size`). Every side of a channel
+    /// must ask for the same: a later one may open it only with at most
+    /// what its creator chose.
+    pub depth: usize,
 }
 
 impl Ports {
@@ -257,7 +263,16 @@ impl Ports {
     pub const ONE_TO_ONE: Ports = Ports {
         senders: 1,
         receivers: 1,
+        depth: crate::protocol::service::SUBSCRIBER_MAX_BUFFER_SIZE,
     };
+
+    /// One sender, one receiver, and a buffer of `depth` samples.
+    pub const fn one_to_one_deep(depth: usize) -> Ports {
+        Ports {
+            depth,
+            ..Ports::ONE_TO_ONE
+        }
+    }
 }
 
 /// Element types of payload slices.
@@ -324,7 +339,7 @@ impl RunNode {
             .max_subscribers(ports.receivers)
             .max_nodes(ports.nodes())
             .history_size(crate::protocol::service::HISTORY_SIZE)
-            .subscriber_max_buffer_size(crate::protocol::service::SUBSCRIBER_MAX_BUFFER_SIZE)
+            .subscriber_max_buffer_size(ports.depth.max(1))
             .subscriber_max_borrowed_samples(
                 crate::protocol::service::SUBSCRIBER_MAX_BORROWED_SAMPLES,
             )
@@ -583,6 +598,18 @@ impl Waiter {
         listeners: impl IntoIterator<Item = &'l Listener<Svc>>,
         tick: Duration,
     ) -> Result<u128, IpcError> {
+        self.wait_which_or(listeners, None, tick)
+    }
+
+    /// [`Waiter::wait_which`], also woken by `wakeup` (another thread's
+    /// [`Wakeup::wake`]): its bit comes after the listeners'. The wakeup is
+    /// left set; [`Wakeup::clear`] it before looking at what it announced.
+    pub fn wait_which_or<'l>(
+        &self,
+        listeners: impl IntoIterator<Item = &'l Listener<Svc>>,
+        wakeup: Option<&Wakeup>,
+        tick: Duration,
+    ) -> Result<u128, IpcError> {
         if SignalHandler::termination_requested() {
             return Err(IpcError::Stopped);
         }
@@ -592,6 +619,11 @@ impl Waiter {
             // SAFETY: the descriptor is only read for this call, while the
             // caller's borrow `'l` keeps its listener, which owns it, open.
             fd: unsafe { l.file_descriptor().native_handle() },
+            events: libc::POLLIN,
+            revents: 0,
+        }));
+        fds.extend(wakeup.map(|w| libc::pollfd {
+            fd: w.fd.as_raw_fd(),
             events: libc::POLLIN,
             revents: 0,
         }));
@@ -623,8 +655,112 @@ impl Waiter {
     }
 }
 
+/// A wakeup another thread of the process can set, for a [`Waiter`] to
+/// return on ([`Waiter::wait_which_or`]): how a thread that gets messages
+/// from outside iceoryx2 (a zenoh callback) wakes one that waits on
+/// iceoryx2 listeners, without that one polling. An `eventfd(2)`: setting
+/// it is one `write`, and it stays set until cleared, however often it was
+/// set.
+#[derive(Debug)]
+pub struct Wakeup {
+    fd: std::os::fd::OwnedFd,
+}
+
+impl Wakeup {
+    /// A wakeup that is not set.
+    pub fn new() -> Result<Self, IpcError> {
+        // SAFETY: eventfd takes no pointers; a non-negative result is a new
+        // descriptor that nothing else owns.
+        let fd = unsafe { libc::eventfd(0, libc::EFD_CLOEXEC | libc::EFD_NONBLOCK) };
+        if fd < 0 {
+            return Err(IpcError::Iceoryx(format!(
+                "eventfd: {}",
+                std::io::Error::last_os_error()
+            )));
+        }
+        // SAFETY: `fd` was just opened above and is owned by nobody else.
+        let fd = unsafe { std::os::fd::FromRawFd::from_raw_fd(fd) };
+        Ok(Wakeup { fd })
+    }
+
+    /// Sets the wakeup (from any thread).
+    pub fn wake(&self) {
+        let one: u64 = 1;
+        // SAFETY: writes the 8 bytes of `one`, which lives across the call,
+        // to the descriptor this value owns. It cannot block (EFD_NONBLOCK);
+        // the only failure, a counter at its maximum, leaves it set anyway.
+        unsafe {
+            libc::write(
+                self.fd.as_raw_fd(),
+                (&one as *const u64).cast(),
+                std::mem::size_of::<u64>(),
+            )
+        };
+    }
+
+    /// Clears the wakeup; true when it was set.
+    pub fn clear(&self) -> bool {
+        let mut n: u64 = 0;
+        // SAFETY: reads at most 8 bytes into `n`, which lives across the
+        // call, from the descriptor this value owns; non-blocking.
+        let r = unsafe {
+            libc::read(
+                self.fd.as_raw_fd(),
+                (&mut n as *mut u64).cast(),
+                std::mem::size_of::<u64>(),
+            )
+        };
+        r == std::mem::size_of::<u64>() as isize && n > 0
+    }
+}
+
 /// True when listener `i` may have an event in a [`Waiter::wait_which`]
 /// result; always for listeners from the 128th on, which share one bit.
 pub fn woken(bits: u128, i: usize) -> bool {
     i >= 127 || bits & (1 << i) != 0
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use std::sync::Arc;
+
+    fn no_listeners<'l>() -> std::iter::Empty<&'l Listener<Svc>> {
+        std::iter::empty()
+    }
+
+    #[test]
+    fn a_wakeup_set_by_another_thread_ends_a_wait_until_it_is_cleared() {
+        let waiter = Waiter::new().unwrap();
+        let wakeup = Arc::new(Wakeup::new().unwrap());
+        assert!(!wakeup.clear(), "new wakeups are not set");
+        // Not set: the wait runs to its tick.
+        let bits = waiter
+            .wait_which_or(no_listeners(), Some(&wakeup), Duration::from_millis(20))
+            .unwrap();
+        assert_eq!(bits, 0);
+        let other = wakeup.clone();
+        let t = std::thread::spawn(move || {
+            std::thread::sleep(Duration::from_millis(20));
+            other.wake();
+            other.wake();
+        });
+        // Its bit comes after the listeners' (none here: bit 0).
+        let bits = waiter
+            .wait_which_or(no_listeners(), Some(&wakeup), Duration::from_secs(60))
+            .unwrap();
+        t.join().unwrap();
+        assert!(woken(bits, 0), "{bits:b}");
+        // Set twice, cleared once; a wait returns at once until then.
+        let again = waiter
+            .wait_which_or(no_listeners(), Some(&wakeup), Duration::from_secs(60))
+            .unwrap();
+        assert!(woken(again, 0));
+        assert!(wakeup.clear());
+        assert!(!wakeup.clear());
+        let bits = waiter
+            .wait_which_or(no_listeners(), Some(&wakeup), Duration::from_millis(20))
+            .unwrap();
+        assert_eq!(bits, 0);
+    }
 }

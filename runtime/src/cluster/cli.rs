@@ -307,6 +307,12 @@ pub fn host_cmd(a: HostArgs) -> Result<i32> {
     if let Some(n) = a.slots {
         set.push(format!("processes.sim.slots={n}"));
     }
+    // The worker queues up to MAX_HELD_PARTS parts at the host's policy;
+    // last, so that no --set of the host's lowers it.
+    set.push(format!(
+        "processes.policy.batch_queue={}",
+        super::dispatch::HOST_BATCH_QUEUE
+    ));
     let local_id = format!("host-{:08x}", host as u32);
     // Named in the host's folder: what to clean up after a host killed with SIGKILL.
     std::fs::write(dir.join(LOCAL_RUN_ID_FILE), format!("{local_id}\n"))?;

@@ -4,24 +4,56 @@
 //! sending. Unit-tested with a fake clock, like the policy's scheduler.
 //!
 //! A batch (a generation's training sets, led by the previous generation's
-//! evaluation) is cut into [`Part`]s as hosts ask for work: a host with room
-//! gets the next contiguous range of sets, as many as fill its environment
-//! slots (the first part also carries the leading evaluation). Every host
-//! holds at most [`Dispatcher::max_in_flight`] parts, so one that finishes
-//! early takes the next part, and a host with more slots gets larger parts:
-//! shares follow capacity. A host that is lost (its presence went away, or
-//! it was silent past the timeout) gives its unfinished parts back; they are
-//! sent again, whole, to the next host with room, and run from their seeds.
-//! Whichever copy of a part finishes first is kept (a part's results are a
-//! function of its seeds, so copies agree). Nothing here reorders results:
+//! evaluation) is cut into [`Part`]s as hosts ask for work, and how is the
+//! [`Cut`]. By default ([`Cut::Stream`]) parts are small, at most an
+//! eighth of a host's slots, and a host holds enough of them to fill its
+//! slots and queue half as many jobs behind: its policy starts a queued job on each slot as
+//! it frees up, and every part that comes back brings the next at once, so
+//! a host's slots are fed about as `fgrl launch`'s are, and at the end of a
+//! batch no host sits on jobs another could run. A host that finishes early
+//! takes more, and a host with more slots holds more: shares follow
+//! capacity. A host that is lost (its presence went away, or it was silent
+//! past the timeout) gives its unfinished parts back; they are sent again,
+//! whole, to the next host with room, and run from their seeds. Whichever
+//! copy of a part finishes first is kept (a part's results are a function
+//! of its seeds, so copies agree). Nothing here reorders results:
 //! [`Dispatcher::take_results`] returns them in job order.
 
 use std::collections::BTreeMap;
 use std::time::{Duration, Instant};
 
-/// Parts a host holds at once by default ([`Dispatcher::max_in_flight`]):
-/// one running and one queued behind it at the host's policy.
-pub(crate) const HELD_PARTS: usize = 2;
+/// Most parts a host holds at once: each is a batch of its own at the
+/// host's policy, whose `params` channel must hold them all unread
+/// ([`HOST_BATCH_QUEUE`]).
+pub(crate) const MAX_HELD_PARTS: usize = 32;
+
+/// The `processes.policy.batch_queue` of a worker host: room for
+/// [`MAX_HELD_PARTS`] parts, and for parts sent again while the first copy
+/// was still unread.
+pub(crate) const HOST_BATCH_QUEUE: usize = MAX_HELD_PARTS + 8;
+
+/// How a batch is cut into parts.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub(crate) enum Cut {
+    /// Parts of at most an eighth of a host's slots (at least a set; and
+    /// smaller as the batch runs out: the remaining jobs' share of half a
+    /// round over the hosts); a host holds parts while their training jobs
+    /// are fewer than its slots and half as many again (a leading
+    /// evaluation does not count), and at most [`MAX_HELD_PARTS`]. The
+    /// trainer learns that a slot is free only when the whole part that
+    /// ran there comes back, so a part of one episode frees its room the
+    /// moment the episode ends: with Walker's 8 slots, the hosts' slot
+    /// occupancy matched `fgrl launch`'s (0.81–0.83), against 0.73–0.74
+    /// with parts of half the slots.
+    Stream,
+    /// Each part fills the host's free slots; a host holds at most
+    /// `parts` of them. The simplest cut: one part's slowest episode holds
+    /// its slots, so it suits episodes of even length.
+    Fill {
+        /// Parts a host holds at once.
+        parts: usize,
+    },
+}
 
 /// A worker host's id (random, chosen by the host per process).
 pub(crate) type HostId = u64;
@@ -114,13 +146,8 @@ pub(crate) struct Dispatcher<R> {
     /// The first set not cut into a part yet.
     next_set: usize,
     timeout: Duration,
-    /// Parts a host may hold at once: one running, one waiting behind it so
-    /// that the host never waits for the network between parts.
-    pub max_in_flight: usize,
-    /// Guided self-scheduling: a part is at least the remaining sets' share
-    /// of half a round over the hosts (large parts first, small at the end),
-    /// so a host's policy waits for a part's longest episode less often.
-    pub guided: bool,
+    /// How parts are cut.
+    pub cut: Cut,
 }
 
 impl<R> Dispatcher<R> {
@@ -133,9 +160,13 @@ impl<R> Dispatcher<R> {
             state: Vec::new(),
             next_set: 0,
             timeout,
-            max_in_flight: HELD_PARTS,
-            guided: true,
+            cut: Cut::Stream,
         }
+    }
+
+    /// The same, cutting batches by `cut`.
+    pub fn with_cut(self, cut: Cut) -> Self {
+        Dispatcher { cut, ..self }
     }
 
     /// Hosts that joined and are not lost.
@@ -321,15 +352,14 @@ impl<R> Dispatcher<R> {
         Some(out)
     }
 
-    /// Hosts with room get work, the one with the most free slots first
-    /// (ties by fewer parts held, then by id): a requeued part if there is
-    /// one, else a new part cut to fill the host's free slots.
+    /// Hosts with room get work, the one with the most room first (ties by
+    /// fewer parts held, then by id): a requeued part if there is one, else
+    /// a new part cut for the host.
     fn assign(&mut self) -> Vec<Command> {
         let mut out = Vec::new();
         let Some(shape) = self.shape else {
             return out;
         };
-        let eps = shape.episodes_per_set;
         loop {
             let requeued = self
                 .state
@@ -338,23 +368,20 @@ impl<R> Dispatcher<R> {
             if requeued.is_none() && (self.next_set >= shape.num_sets && !self.parts.is_empty()) {
                 break;
             }
-            let parts = &self.parts;
-            let free = |h: &HostState| -> i64 {
-                let busy: usize = h.in_flight.iter().map(|&p| parts[p].jobs(eps)).sum();
-                h.slots as i64 - busy as i64
-            };
             let best = self
                 .hosts
                 .iter()
-                .filter(|(_, h)| h.in_flight.len() < self.max_in_flight)
-                .max_by_key(|(&id, h)| {
-                    (free(h), -(h.in_flight.len() as i64), std::cmp::Reverse(id))
+                .filter_map(|(&id, h)| self.room(h, shape).map(|r| (id, h, r)))
+                .max_by_key(|&(id, h, room)| {
+                    (room, -(h.in_flight.len() as i64), std::cmp::Reverse(id))
                 })
-                .map(|(&id, h)| (id, h.slots));
-            let Some((host, slots)) = best else { break };
+                .map(|(id, h, room)| (id, h.slots, room));
+            let Some((host, slots, room)) = best else {
+                break;
+            };
             let part = match requeued {
                 Some(p) => p,
-                None => self.cut_next(shape, slots),
+                None => self.cut_next(shape, slots, room),
             };
             self.state[part] = PartState::Running;
             self.hosts
@@ -367,25 +394,43 @@ impl<R> Dispatcher<R> {
         out
     }
 
-    /// Cuts the next part: as many sets as fill `slots` (at least one; the
-    /// leading evaluation's episodes count in the first part's), or more
-    /// when [`Dispatcher::guided`] (then in whole rounds of `slots`).
-    fn cut_next(&mut self, shape: BatchShape, slots: usize) -> usize {
+    /// The jobs host `h` has room for (under [`Cut::Fill`] its free slots,
+    /// negative when overbooked), `None` when it takes no part now.
+    fn room(&self, h: &HostState, shape: BatchShape) -> Option<i64> {
+        let eps = shape.episodes_per_set;
+        match self.cut {
+            Cut::Fill { parts } => {
+                let busy: usize = h.in_flight.iter().map(|&p| self.parts[p].jobs(eps)).sum();
+                (h.in_flight.len() < parts).then(|| h.slots as i64 - busy as i64)
+            }
+            Cut::Stream => {
+                let held: usize = h
+                    .in_flight
+                    .iter()
+                    .map(|&p| self.parts[p].num_sets * eps)
+                    .sum();
+                let room = (h.slots + stream_spare(h.slots)).saturating_sub(held);
+                (h.in_flight.len() < MAX_HELD_PARTS && room > 0).then_some(room as i64)
+            }
+        }
+    }
+
+    /// Cuts the next part for a host of `slots` slots with room for `room`
+    /// jobs (at least one set; the first part also carries the leading
+    /// evaluation). [`Cut::Fill`]: as many sets as fill the slots.
+    fn cut_next(&mut self, shape: BatchShape, slots: usize, room: i64) -> usize {
         let first = self.parts.is_empty();
         let lead = if first { shape.lead_eval } else { 0 };
         let eps = shape.episodes_per_set;
         let remaining = shape.num_sets - self.next_set;
-        let mut want = slots.saturating_sub(lead).div_ceil(eps).max(1);
-        if self.guided {
-            want = want.max(remaining.div_ceil(2 * self.hosts.len().max(1)));
-            // Whole rounds of the host's slots: every part is a batch of its
-            // own to the host's policy, so one that ends with a partial
-            // round leaves slots idle for an episode's length.
-            let slots = slots.max(1);
-            let rounds = (lead + want * eps).div_ceil(slots);
-            want = ((rounds * slots).saturating_sub(lead) / eps).max(1);
-        }
-        let num_sets = want.min(remaining);
+        let want = match self.cut {
+            Cut::Fill { .. } => slots.saturating_sub(lead).div_ceil(eps),
+            Cut::Stream => {
+                let share = (remaining * eps).div_ceil(2 * self.hosts.len().max(1));
+                share.min(slots.div_ceil(8)).min(room.max(0) as usize) / eps
+            }
+        };
+        let num_sets = want.clamp(1, remaining.max(1));
         let index = self.parts.len();
         self.parts.push(Part {
             index,
@@ -397,6 +442,13 @@ impl<R> Dispatcher<R> {
         self.next_set += num_sets;
         index
     }
+}
+
+/// Jobs a host of `slots` slots holds beyond its slots under
+/// [`Cut::Stream`]: what its policy starts while the parts that freed the
+/// slots travel back and the next ones come.
+fn stream_spare(slots: usize) -> usize {
+    slots.div_ceil(2)
 }
 
 #[cfg(test)]
@@ -443,7 +495,7 @@ mod tests {
     fn parts_follow_capacity_and_results_come_back_in_job_order() {
         let t0 = Instant::now();
         let mut d = Dispatcher::<usize>::new(Duration::from_secs(5));
-        d.guided = false;
+        d.cut = Cut::Fill { parts: 2 };
         assert!(d.start(shape(3, 20, 2)).is_empty(), "no host yet");
         // Host 1: 8 slots; the first part carries the 3 evaluation episodes.
         assert_eq!(sends(&d.join(1, 8, t0)), vec![(1, 0), (1, 1)]);
@@ -490,7 +542,7 @@ mod tests {
     fn a_host_that_finishes_early_takes_more() {
         let t0 = Instant::now();
         let mut d = Dispatcher::<usize>::new(Duration::from_secs(5));
-        d.guided = false;
+        d.cut = Cut::Fill { parts: 2 };
         d.join(1, 4, t0);
         d.join(2, 4, t0);
         let first = sends(&d.start(shape(0, 40, 1)));
@@ -522,7 +574,7 @@ mod tests {
     fn a_lost_hosts_parts_run_again_elsewhere_and_late_copies_are_not_kept() {
         let t0 = Instant::now();
         let mut d = Dispatcher::<usize>::new(Duration::from_secs(5));
-        d.guided = false;
+        d.cut = Cut::Fill { parts: 2 };
         d.join(1, 1, t0);
         d.join(2, 1, t0);
         d.start(shape(0, 6, 1));
@@ -555,10 +607,9 @@ mod tests {
     fn a_silent_host_is_lost_after_the_timeout() {
         let t0 = Instant::now();
         let mut d = Dispatcher::<usize>::new(Duration::from_secs(5));
-        d.guided = false;
+        d.cut = Cut::Fill { parts: 1 };
         d.join(1, 1, t0);
         d.join(2, 1, t0);
-        d.max_in_flight = 1;
         d.start(shape(0, 2, 1));
         d.heard(2, t0 + Duration::from_secs(4));
         assert!(d.tick(t0 + Duration::from_secs(4)).is_empty());
@@ -575,7 +626,7 @@ mod tests {
     fn a_host_joining_mid_batch_takes_work_and_wrong_results_are_refused() {
         let t0 = Instant::now();
         let mut d = Dispatcher::<usize>::new(Duration::from_secs(5));
-        d.guided = false;
+        d.cut = Cut::Fill { parts: 2 };
         d.join(1, 1, t0);
         d.start(shape(0, 6, 1));
         assert_eq!(sends(&d.join(2, 2, t0)), vec![(2, 2), (2, 3)]);
@@ -606,7 +657,7 @@ mod tests {
     fn a_part_given_back_runs_again_and_an_evaluation_alone_is_one_part() {
         let t0 = Instant::now();
         let mut d = Dispatcher::<usize>::new(Duration::from_secs(5));
-        d.guided = false;
+        d.cut = Cut::Fill { parts: 2 };
         d.join(1, 8, t0);
         assert_eq!(sends(&d.start(shape(0, 1, 5))), vec![(1, 0)]);
         assert_eq!(d.parts().len(), 1);
@@ -616,55 +667,117 @@ mod tests {
         assert!(d.take_results().is_none(), "the batch is over");
     }
 
-    #[test]
-    fn guided_parts_start_large_and_shrink_to_the_slots() {
-        let t0 = Instant::now();
-        let mut d = Dispatcher::<usize>::new(Duration::from_secs(5));
-        d.join(1, 4, t0);
-        d.join(2, 4, t0);
-        d.start(shape(0, 40, 1));
-        // Drain in whatever order the hosts get parts.
+    /// Finishes the oldest part of whichever host holds one, until the
+    /// batch is done; the sizes (in sets) of the parts as cut.
+    fn drain(d: &mut Dispatcher<usize>, t: Instant) -> Vec<usize> {
         while let Some((&h, _)) = d.hosts.iter().find(|(_, s)| !s.in_flight.is_empty()) {
             let p = d.hosts[&h].in_flight[0];
-            finish(&mut d, h, p, t0);
+            finish(d, h, p, t);
         }
-        let sizes: Vec<usize> = d.parts().iter().map(|p| p.num_sets).collect();
-        assert_eq!(
-            sizes[0], 12,
-            "a quarter of 40 sets over two hosts, in whole rounds of 4 slots: {sizes:?}"
-        );
-        assert!(
-            sizes[..sizes.len() - 1].iter().all(|n| n % 4 == 0),
-            "whole rounds but the rest: {sizes:?}"
-        );
-        assert!(sizes.windows(2).all(|w| w[0] >= w[1]), "{sizes:?}");
-        assert!(
-            sizes[..sizes.len() - 1].iter().all(|&n| n >= 4),
-            "{sizes:?}"
-        );
-        assert!(
-            sizes.len() < 10,
-            "fewer parts than one per 4 slots: {sizes:?}"
-        );
-        assert_eq!(d.take_results().unwrap(), (0..40).collect::<Vec<_>>());
+        d.parts().iter().map(|p| p.num_sets).collect()
+    }
+
+    /// Training jobs `host` holds.
+    fn held(d: &Dispatcher<usize>, host: HostId) -> usize {
+        let eps = d.shape.unwrap().episodes_per_set;
+        d.hosts[&host]
+            .in_flight
+            .iter()
+            .map(|&p| d.parts()[p].num_sets * eps)
+            .sum()
     }
 
     #[test]
-    fn guided_parts_with_a_leading_evaluation_are_whole_rounds_of_the_hosts_slots() {
+    fn streamed_parts_fill_a_hosts_slots_and_half_again_and_shrink_at_the_end() {
         let t0 = Instant::now();
         let mut d = Dispatcher::<usize>::new(Duration::from_secs(5));
         d.join(1, 8, t0);
         d.join(2, 8, t0);
         // Walker's batch: 8 evaluation episodes, then 64 sets of one episode.
         d.start(shape(8, 64, 1));
-        while let Some((&h, _)) = d.hosts.iter().find(|(_, s)| !s.in_flight.is_empty()) {
-            let p = d.hosts[&h].in_flight[0];
-            finish(&mut d, h, p, t0);
+        assert_eq!(d.parts()[0].lead_eval, 8, "the first part leads");
+        assert_eq!(d.parts()[0].num_sets, 1, "an eighth of 8 slots");
+        // Each host holds 8 + 4 training jobs (the evaluation aside).
+        assert_eq!((held(&d, 1), held(&d, 2)), (12, 12));
+        assert_eq!(d.hosts[&2].in_flight.len(), 12);
+        // A part that comes back brings as much again, at once.
+        let p = d.hosts[&2].in_flight[0];
+        let next = sends(&finish(&mut d, 2, p, t0));
+        assert!(next.iter().all(|&(h, _)| h == 2), "{next:?}");
+        assert_eq!(held(&d, 2), 12);
+        let sizes = drain(&mut d, t0);
+        assert!(sizes.iter().all(|&n| n == 1), "{sizes:?}");
+        assert_eq!(d.take_results().unwrap(), (0..72).collect::<Vec<_>>());
+    }
+
+    #[test]
+    fn streamed_parts_of_a_large_host_shrink_at_the_end() {
+        let t0 = Instant::now();
+        let mut d = Dispatcher::<usize>::new(Duration::from_secs(5));
+        d.join(1, 64, t0);
+        d.join(2, 64, t0);
+        d.start(shape(0, 512, 1));
+        let sizes = drain(&mut d, t0);
+        assert_eq!(sizes[0], 8, "an eighth of 64 slots");
+        assert!(sizes.iter().all(|&n| (1..=8).contains(&n)), "{sizes:?}");
+        // The remaining jobs' share of half a round: smaller at the end.
+        assert!(
+            sizes[sizes.len() - 4..].iter().all(|&n| n <= 2),
+            "{sizes:?}"
+        );
+        assert_eq!(sizes.last(), Some(&1), "{sizes:?}");
+        assert_eq!(sizes.iter().sum::<usize>(), 512);
+        assert_eq!(d.take_results().unwrap(), (0..512).collect::<Vec<_>>());
+    }
+
+    #[test]
+    fn streamed_parts_of_several_episodes_are_whole_sets() {
+        let t0 = Instant::now();
+        let mut d = Dispatcher::<usize>::new(Duration::from_secs(5));
+        d.join(1, 8, t0);
+        // Clustering's batch: 64 evaluation episodes, 64 sets of 4 episodes.
+        d.start(shape(64, 64, 4));
+        assert_eq!(d.parts()[0].jobs(4), 64 + 4);
+        // 12 training jobs of room: three parts of one set.
+        assert_eq!(d.hosts[&1].in_flight.len(), 3);
+        let sizes = drain(&mut d, t0);
+        assert!(sizes.iter().all(|&n| n == 1), "{sizes:?}");
+        let want: Vec<usize> = (0..64 + 256).collect();
+        assert_eq!(d.take_results().unwrap(), want);
+    }
+
+    #[test]
+    fn a_host_holds_at_most_max_held_parts() {
+        let t0 = Instant::now();
+        let mut d = Dispatcher::<usize>::new(Duration::from_secs(5));
+        // A large host among many small ones: parts of 2 sets (80 sets'
+        // share of half a round over 21 hosts), room for 96 jobs.
+        d.join(1, 64, t0);
+        for h in 2..=21 {
+            d.join(h, 1, t0);
         }
-        let jobs: Vec<usize> = d.parts().iter().map(|p| p.jobs(1)).collect();
-        assert!(jobs.iter().all(|j| j % 8 == 0), "{jobs:?}");
-        assert_eq!(jobs.iter().sum::<usize>(), 72);
-        assert_eq!(d.parts()[0].lead_eval, 8);
+        d.start(shape(0, 80, 1));
+        assert_eq!(d.parts()[0].num_sets, 2);
+        assert_eq!(d.hosts[&1].in_flight.len(), MAX_HELD_PARTS);
+        assert!(held(&d, 1) < 96, "the cap, not the room, stopped it");
+        drain(&mut d, t0);
+        assert_eq!(d.take_results().unwrap(), (0..80).collect::<Vec<_>>());
+    }
+
+    #[test]
+    fn a_lost_hosts_streamed_parts_run_on_the_other() {
+        let t0 = Instant::now();
+        let mut d = Dispatcher::<usize>::new(Duration::from_secs(5));
+        d.join(1, 8, t0);
+        d.join(2, 8, t0);
+        d.start(shape(8, 64, 1));
+        let held_by_1 = d.hosts[&1].in_flight.clone();
+        let cmds = d.lose(1, "killed", t0);
+        assert!(
+            matches!(&cmds[0], Command::Lost { host: 1, requeued, .. } if *requeued == held_by_1)
+        );
+        drain(&mut d, t0);
+        assert_eq!(d.hosts(), vec![2]);
         assert_eq!(d.take_results().unwrap(), (0..72).collect::<Vec<_>>());
     }
 }

@@ -21,14 +21,13 @@ use std::sync::{mpsc, Arc};
 use std::time::{Duration, Instant};
 
 use fgrl_ipc::protocol::{random_id, ParamsHeader, Phase};
-use fgrl_ipc::RunNode;
+use fgrl_ipc::{RunNode, Wakeup};
 use fgrl_trainer::CandidateRebuild;
 use iceoryx2_bb_posix::signal::SignalHandler;
 use zenoh::qos::CongestionControl;
 use zenoh::sample::SampleKind;
 use zenoh::{Session, Wait};
 
-use super::dispatch::HELD_PARTS;
 use super::wire::{
     self, Hello, JoinReply, PartMsg, PartOutcome, PartParams, ReturnsMsg, WireReturn,
 };
@@ -189,43 +188,46 @@ pub fn serve(plan: WorkerPlan) -> Result<(), ClusterError> {
         policy.param_counts(),
         plan.profile_dir.clone(),
         plan.config.run.checkpoint_every,
-        graph.policy_wait,
+        &graph,
     )?;
     let run = plan.me.run_id.clone().expect("admitted to a run");
     let session = net::host_session(&plan.cluster)?;
+    // What the zenoh callbacks receive goes into `rx`, and the wakeup ends
+    // the worker's wait for the policy's returns at once.
+    let wakeup = Arc::new(Wakeup::new()?);
+    runner.set_wakeup(wakeup.clone());
     let (tx, rx) = mpsc::channel();
+    let waker = wakeup.clone();
+    let post = move |m: Incoming| {
+        tx.send(m).ok();
+        waker.wake();
+    };
     let net_err = |what: &str, e: zenoh::Error| ClusterError::Net(format!("{what}: {e}"));
-    let part_tx = tx.clone();
+    let post_part = post.clone();
     let _parts = session
         .declare_subscriber(wire::part_key(&run, plan.me.host))
         .callback(
             move |s| match wire::decode::<PartMsg>(&s.payload().to_bytes()) {
-                Ok(m) => {
-                    part_tx
-                        .send(Incoming::Part(Box::new(m), wire::unix_ns()))
-                        .ok();
-                }
+                Ok(m) => post_part(Incoming::Part(Box::new(m), wire::unix_ns())),
                 Err(e) => tracing::warn!(error = %e, "undecodable part"),
             },
         )
         .wait()
         .map_err(|e| net_err("parts", e))?;
-    let gone_tx = tx.clone();
+    let post_gone = post.clone();
     let _trainer = session
         .liveliness()
         .declare_subscriber(wire::trainer_key(&run))
         .callback(move |s| {
             if s.kind() == SampleKind::Delete {
-                gone_tx.send(Incoming::TrainerGone).ok();
+                post_gone(Incoming::TrainerGone);
             }
         })
         .wait()
         .map_err(|e| net_err("trainer presence", e))?;
     let _bye = session
         .declare_subscriber(wire::bye_key(&run))
-        .callback(move |_| {
-            tx.send(Incoming::Bye).ok();
-        })
+        .callback(move |_| post(Incoming::Bye))
         .wait()
         .map_err(|e| net_err("bye", e))?;
     let _alive = session
@@ -235,7 +237,7 @@ pub fn serve(plan: WorkerPlan) -> Result<(), ClusterError> {
         .map_err(|e| net_err("host presence", e))?;
     let beating = Arc::new(AtomicBool::new(true));
     let beat = beat_thread(session.clone(), run.clone(), plan.me.host, beating.clone());
-    let r = serve_loop(&session, &plan, &run, &rx, &mut runner);
+    let r = serve_loop(&session, &plan, &run, (&rx, &wakeup), &mut runner);
     beating.store(false, Ordering::SeqCst);
     beat.join().ok();
     if r.is_ok() {
@@ -317,22 +319,16 @@ struct Running {
     of: PartOf,
 }
 
-/// How long the worker waits for returns before it looks for new parts
-/// again, while fewer parts run than the trainer keeps at a host
-/// ([`HELD_PARTS`]): the next one is on its way, and waits at most this long
-/// before the policy queues it.
-const POLL_EXPECTING_A_PART: Duration = Duration::from_millis(1);
-
-/// The same with [`HELD_PARTS`] parts running: no other part comes before
-/// one of them is done (only the trainer's other messages, which can wait).
-/// Waking every millisecond here cost each host a few per cent of a core.
-const POLL_HOLDING_ALL: Duration = Duration::from_millis(50);
+/// How long the worker waits at most for the policy's returns or a message
+/// from the trainer (either ends the wait at once): how often it looks at
+/// signals and at whether its trainer is still there.
+const WAIT_TICK: Duration = Duration::from_millis(250);
 
 fn serve_loop(
     session: &Session,
     plan: &WorkerPlan,
     run: &str,
-    rx: &mpsc::Receiver<Incoming>,
+    (rx, wakeup): (&mpsc::Receiver<Incoming>, &Wakeup),
     runner: &mut IpcRunner,
 ) -> Result<(), ClusterError> {
     let me = &plan.me;
@@ -381,55 +377,54 @@ fn serve_loop(
                 )));
             }
         }
-        // New parts go to the policy at once, queued behind the running
-        // ones; with parts running, the returns are waited for instead.
-        let incoming = if running.is_empty() {
-            rx.recv_timeout(Duration::from_millis(250))
-        } else {
-            rx.try_recv().map_err(|e| match e {
-                mpsc::TryRecvError::Empty => mpsc::RecvTimeoutError::Timeout,
-                mpsc::TryRecvError::Disconnected => mpsc::RecvTimeoutError::Disconnected,
-            })
-        };
-        match incoming {
-            Ok(Incoming::Bye) => {
-                eprintln!("fgrl host: the run is over");
-                return Ok(());
-            }
-            Ok(Incoming::TrainerGone) => {
-                if trainer.take().is_some() {
-                    eprintln!("fgrl host: the trainer went away; joining it again when it is back");
-                    alone_since = Some(Instant::now());
+        // Cleared before looking: whatever comes after sets it again, and
+        // the wait below returns at once.
+        wakeup.clear();
+        let mut came: Vec<Incoming> = rx.try_iter().collect();
+        if came.is_empty() && running.is_empty() {
+            match rx.recv_timeout(WAIT_TICK) {
+                Ok(m) => came.push(m),
+                Err(mpsc::RecvTimeoutError::Timeout) => {}
+                Err(mpsc::RecvTimeoutError::Disconnected) => {
+                    return Err(ClusterError::Net("the zenoh session closed".into()))
                 }
-                cache = None;
-                running.clear();
-                runner.abandon();
             }
-            Ok(Incoming::Part(m, recv)) if Some(m.trainer_session) == trainer => {
-                let of = PartOf::new(&m, recv);
-                if !running.iter().any(|r| r.of.same_part(&of)) {
-                    match start_part(&m, &mut cache, runner, local_session)? {
-                        Started::Running(ticket) => running.push(Running { ticket, of }),
-                        Started::Refused(outcome) => send_back(of.reply(me.host, outcome))?,
+        }
+        // New parts go to the policy at once, queued behind the running ones.
+        for m in came {
+            match m {
+                Incoming::Bye => {
+                    eprintln!("fgrl host: the run is over");
+                    return Ok(());
+                }
+                Incoming::TrainerGone => {
+                    if trainer.take().is_some() {
+                        eprintln!(
+                            "fgrl host: the trainer went away; joining it again when it is back"
+                        );
+                        alone_since = Some(Instant::now());
+                    }
+                    cache = None;
+                    running.clear();
+                    runner.abandon();
+                }
+                Incoming::Part(m, recv) if Some(m.trainer_session) == trainer => {
+                    let of = PartOf::new(&m, recv);
+                    if !running.iter().any(|r| r.of.same_part(&of)) {
+                        match start_part(&m, &mut cache, runner, local_session)? {
+                            Started::Running(ticket) => running.push(Running { ticket, of }),
+                            Started::Refused(outcome) => send_back(of.reply(me.host, outcome))?,
+                        }
                     }
                 }
-                continue; // another part may be waiting
-            }
-            Ok(Incoming::Part(..)) => {} // of an earlier trainer process
-            Err(mpsc::RecvTimeoutError::Timeout) => {}
-            Err(mpsc::RecvTimeoutError::Disconnected) => {
-                return Err(ClusterError::Net("the zenoh session closed".into()))
+                Incoming::Part(..) => {} // of an earlier trainer process
             }
         }
         if running.is_empty() {
             continue;
         }
-        let wait = if running.len() >= HELD_PARTS {
-            POLL_HOLDING_ALL
-        } else {
-            POLL_EXPECTING_A_PART
-        };
-        for (ticket, returns) in runner.poll(wait)? {
+        // Until returns come, the trainer sends something, or the tick.
+        for (ticket, returns) in runner.poll(WAIT_TICK)? {
             let Some(k) = running.iter().position(|r| r.ticket == ticket) else {
                 continue;
             };

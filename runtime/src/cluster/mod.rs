@@ -67,6 +67,12 @@ pub struct ClusterConfig {
     /// `explicit` (the figures are the same either way).
     #[serde(default)]
     pub send: SendParams,
+    /// How a generation is cut into parts for the hosts: `stream` (small
+    /// parts, a few jobs queued at each host) or `rounds` (a round of a
+    /// host's slots per part, two held; fewer messages, for episodes as
+    /// short as a network round trip). The figures are the same either way.
+    #[serde(default)]
+    pub parts: PartCut,
     /// TLS: the certificate authority that signed the trainer's (and, for
     /// mutual TLS, the hosts') certificate.
     #[serde(default)]
@@ -97,6 +103,26 @@ pub enum SendParams {
     Explicit,
 }
 
+/// How a generation is cut into parts (`[cluster] parts`).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum PartCut {
+    /// Small parts streamed to each host ([`dispatch::Cut::Stream`]).
+    #[default]
+    Stream,
+    /// A round of the host's slots per part, two held ([`dispatch::Cut::Fill`]).
+    Rounds,
+}
+
+impl PartCut {
+    pub(crate) fn cut(self) -> dispatch::Cut {
+        match self {
+            PartCut::Stream => dispatch::Cut::Stream,
+            PartCut::Rounds => dispatch::Cut::Fill { parts: 2 },
+        }
+    }
+}
+
 fn default_listen() -> String {
     DEFAULT_LISTEN.into()
 }
@@ -112,6 +138,7 @@ impl Default for ClusterConfig {
             token: None,
             host_timeout: default_timeout(),
             send: SendParams::Auto,
+            parts: PartCut::Stream,
             tls_root_ca: None,
             tls_cert: None,
             tls_key: None,

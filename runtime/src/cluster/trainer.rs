@@ -301,7 +301,8 @@ impl ClusterRunner {
             _returns,
             _beats,
             _token,
-            dispatcher: Dispatcher::new(Duration::from_secs_f64(cfg.host_timeout)),
+            dispatcher: Dispatcher::new(Duration::from_secs_f64(cfg.host_timeout))
+                .with_cut(cfg.parts.cut()),
             hosts: BTreeMap::new(),
             lost: BTreeMap::new(),
             recipe: None,

@@ -116,6 +116,10 @@ pub struct PolicyTable {
     /// Pin lanes and simulators to cores (default true).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub pin: Option<bool>,
+    /// Parameter batches that may wait unread on the policy's channel
+    /// (default 4; `fgrl host` raises it for the parts its worker queues).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub batch_queue: Option<i64>,
 }
 
 /// `[processes.trainer]` as written.

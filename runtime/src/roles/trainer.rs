@@ -4,6 +4,7 @@
 
 use std::path::PathBuf;
 use std::sync::atomic::AtomicBool;
+use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 use fgrl_ipc::channels;
@@ -13,7 +14,7 @@ use fgrl_ipc::protocol::{
     check_peer, now_ns, random_id, returns_kind, EpisodeReturn, ParamsHeader, Phase, ReturnsHeader,
     MAX_LEVELS,
 };
-use fgrl_ipc::{IpcError, Receiver, RunNode, Sender, Waiter, LIVENESS_TICK};
+use fgrl_ipc::{IpcError, Receiver, RunNode, Sender, Waiter, Wakeup, LIVENESS_TICK};
 
 use super::RoleError;
 use crate::config::RunConfig;
@@ -49,6 +50,8 @@ pub struct IpcRunner {
     /// The policy went away since the last (re)send.
     policy_lost: bool,
     last_reap: Instant,
+    /// Set by another thread when [`Self::poll`] should return early.
+    wakeup: Option<Arc<Wakeup>>,
 }
 
 /// Why a batch in flight is sent again.
@@ -84,17 +87,25 @@ impl IpcRunner {
         sizes: Vec<usize>,
         profile_dir: Option<PathBuf>,
         checkpoint_every: u64,
-        policy_wait: Duration,
+        graph: &ProcessGraph,
     ) -> Result<Self, IpcError> {
+        let policy_wait = graph.policy_wait;
         if sizes.len() > MAX_LEVELS {
             return Err(IpcError::Protocol(format!(
                 "{} levels; the protocol carries at most {MAX_LEVELS}",
                 sizes.len()
             )));
         }
-        let returns_rx = node.receiver::<EpisodeReturn, ReturnsHeader>(channels::RETURNS)?;
+        let returns_rx = node.receiver_with::<EpisodeReturn, ReturnsHeader>(
+            channels::RETURNS,
+            channels::returns_ports(graph.batch_queue),
+        )?;
         let total: usize = sizes.iter().sum();
-        let params_tx = node.sender::<f32, ParamsHeader>(channels::PARAMS, total * 8)?;
+        let params_tx = node.sender_with::<f32, ParamsHeader>(
+            channels::PARAMS,
+            total * 8,
+            channels::params_ports(graph.batch_queue),
+        )?;
         params_tx.wait_connected(&node, policy_wait)?;
         Ok(IpcRunner {
             node,
@@ -112,6 +123,7 @@ impl IpcRunner {
             policy_missing: None,
             policy_lost: false,
             last_reap: Instant::now(),
+            wakeup: None,
         })
     }
 
@@ -245,6 +257,13 @@ impl IpcRunner {
         Ok(self.next_ticket)
     }
 
+    /// Lets another thread end a [`Self::poll`] early with
+    /// [`Wakeup::wake`] (a worker host's zenoh callbacks, when a part came).
+    /// The owner clears it before it looks at what came.
+    pub(crate) fn set_wakeup(&mut self, wakeup: Arc<Wakeup>) {
+        self.wakeup = Some(wakeup);
+    }
+
     /// Forgets the batches in flight (their trainer went away): returns of
     /// theirs that still come are ignored.
     pub(crate) fn abandon(&mut self) {
@@ -356,10 +375,16 @@ impl IpcRunner {
             if now >= deadline {
                 return Ok(done);
             }
-            self.waiter.wait(
-                &[self.returns_rx.listener()],
+            let woke = self.waiter.wait_which_or(
+                [self.returns_rx.listener()],
+                self.wakeup.as_deref(),
                 (deadline - now).min(LIVENESS_TICK),
             )?;
+            if self.wakeup.is_some() && fgrl_ipc::woken(woke, 1) {
+                // The owner has something to look at (a worker host's part
+                // came over the network): it calls again when done.
+                return Ok(done);
+            }
             if self.last_reap.elapsed() >= LIVENESS_TICK {
                 self.last_reap = Instant::now();
                 // A killed policy's ports linger until its node is removed.
@@ -493,7 +518,7 @@ pub fn run_trainer(
         exp.policy().param_counts(),
         Some(exp.run_dir().join(fgrl_ipc::profiler::DIR)),
         exp.config().run.checkpoint_every,
-        graph.policy_wait,
+        &graph,
     ) {
         Ok(r) => r,
         Err(IpcError::Stopped) => {

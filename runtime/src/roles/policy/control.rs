@@ -65,8 +65,15 @@ pub(super) fn control_loop(
 ) -> Result<(), RoleError> {
     let ports = Ports {
         node,
-        params_rx: node.receiver::<f32, ParamsHeader>(channels::PARAMS)?,
-        returns_tx: node.sender::<EpisodeReturn, ReturnsHeader>(channels::RETURNS, 1024)?,
+        params_rx: node.receiver_with::<f32, ParamsHeader>(
+            channels::PARAMS,
+            channels::params_ports(ctx.graph.batch_queue),
+        )?,
+        returns_tx: node.sender_with::<EpisodeReturn, ReturnsHeader>(
+            channels::RETURNS,
+            1024,
+            channels::returns_ports(ctx.graph.batch_queue),
+        )?,
         join_rx: node.receiver_with::<u32, JoinRequest>(channels::JOIN, JOIN_CHANNEL_PORTS)?,
         reply_tx: node.sender_with::<u8, JoinReply>(channels::REPLY, 256, REPLY_CHANNEL_PORTS)?,
         lane_tx: (0..ctx.lanes)
@@ -208,7 +215,12 @@ fn params(ctx: &PolicyCtx<'_>, ports: &Ports<'_>) -> Result<bool, RoleError> {
             }
             Params::Duplicate => continue,
             Params::Accepted { replaced } => {
-                if h.phase == Phase::Train as u32 && h.generation.is_multiple_of(every) {
+                // Once a generation: a worker host's parts of one generation
+                // are many batches, and only the first starts at set 0.
+                if h.phase == Phase::Train as u32
+                    && h.generation.is_multiple_of(every)
+                    && h.reserved == 0
+                {
                     ctx.prof.write();
                 }
                 if let Some(old) = replaced {

@@ -222,7 +222,7 @@ pub(super) fn lane_loop(
         1,
         Ports {
             senders: ctx.lanes,
-            receivers: 1,
+            ..Ports::ONE_TO_ONE
         },
     )?;
     let waiter = Waiter::new()?;

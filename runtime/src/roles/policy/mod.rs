@@ -251,7 +251,7 @@ fn policy_process(run_id: &str, config: &RunConfig, prof: &Profiles) -> Result<(
             &ctx.control_channel(),
             Ports {
                 senders: ctx.lanes,
-                receivers: 1,
+                ..Ports::ONE_TO_ONE
             },
         )?;
         let lanes: Vec<_> = (0..ctx.lanes)
