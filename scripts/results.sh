@@ -28,6 +28,7 @@ declare -A dest=(
     [probe-fds-sigma]=results/clustering/probe-fds-sigma
     [probe-fds-sigma01]=results/clustering/probe-fds-sigma01
     [probe-fds-onestep-sigma01]=results/clustering/probe-fds-onestep-sigma01
+    [fds-sigma05]=results/clustering/fds-sigma05
     [mujoco-fgnn]=results/mujoco/fgnn
     [walker-comparison]=results/mujoco/walker-comparison
     [probe-walker-reward]=results/mujoco/probe-walker-reward
