@@ -9,7 +9,7 @@ use std::time::{Duration, Instant};
 use fgrl_ipc::protocol::{
     returns_kind, EpisodeReturn, ParamsHeader, Phase, ReturnsHeader, MAX_LEVELS,
 };
-use fgrl_ipc::{RunNode, LIVENESS_TICK};
+use fgrl_ipc::{channels, RunNode, LIVENESS_TICK};
 
 const FGRL: &str = env!("CARGO_BIN_EXE_fgrl");
 
@@ -73,9 +73,18 @@ fn a_nan_return_stops_the_trainer_with_its_checkpoint_intact() {
         .unwrap();
 
     let node = RunNode::open(&run_id, "policy").unwrap();
-    let params = node.receiver::<f32, ParamsHeader>("params").unwrap();
+    // The channels as the trainer opens them (processes.policy.batch_queue
+    // at its default): whoever comes first creates them.
+    let queue = fgrl_ipc::protocol::service::SUBSCRIBER_MAX_BUFFER_SIZE;
+    let params = node
+        .receiver_with::<f32, ParamsHeader>(channels::PARAMS, channels::params_ports(queue))
+        .unwrap();
     let returns = node
-        .sender::<EpisodeReturn, ReturnsHeader>("returns", 64)
+        .sender_with::<EpisodeReturn, ReturnsHeader>(
+            channels::RETURNS,
+            64,
+            channels::returns_ports(queue),
+        )
         .unwrap();
     let hello = |has: Option<&ParamsHeader>| {
         returns
