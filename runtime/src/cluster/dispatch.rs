@@ -427,7 +427,7 @@ impl<R> Dispatcher<R> {
             Cut::Fill { .. } => slots.saturating_sub(lead).div_ceil(eps),
             Cut::Stream => {
                 let share = (remaining * eps).div_ceil(2 * self.hosts.len().max(1));
-                share.min(slots.div_ceil(8)).min(room.max(0) as usize) / eps
+                share.min(stream_part(slots)).min(room.max(0) as usize) / eps
             }
         };
         let num_sets = want.clamp(1, remaining.max(1));
@@ -442,6 +442,11 @@ impl<R> Dispatcher<R> {
         self.next_set += num_sets;
         index
     }
+}
+
+/// Most jobs of a part for a host of `slots` slots under [`Cut::Stream`].
+fn stream_part(slots: usize) -> usize {
+    slots.div_ceil(8)
 }
 
 /// Jobs a host of `slots` slots holds beyond its slots under

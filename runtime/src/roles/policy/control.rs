@@ -81,6 +81,8 @@ pub(super) fn control_loop(
             .collect::<Result<Vec<_>, _>>()?,
     };
     let waiter = Waiter::new()?;
+    // The last generation whose profile was written.
+    let mut profiled: Option<u64> = None;
     ports.hello(ctx, None)?;
     // Which channels to look at: bit 0 params, bit 1 join, bit 2 the lanes.
     let mut woken: u128 = u128::MAX;
@@ -91,7 +93,7 @@ pub(super) fn control_loop(
         if ipc::woken(woken, 1) {
             joins(ctx, &ports, stop)?;
         }
-        if ipc::woken(woken, 0) && params(ctx, &ports)? {
+        if ipc::woken(woken, 0) && params(ctx, &ports, &mut profiled)? {
             return Ok(());
         }
         if ipc::woken(woken, 2) {
@@ -198,8 +200,14 @@ fn joins(ctx: &PolicyCtx<'_>, ports: &Ports<'_>, stop: &AtomicBool) -> Result<()
     Ok(())
 }
 
-/// Parameter batches from the trainer; true when the run is over.
-fn params(ctx: &PolicyCtx<'_>, ports: &Ports<'_>) -> Result<bool, RoleError> {
+/// Parameter batches from the trainer; true when the run is over. The
+/// profile is written at the first batch of every checkpoint generation
+/// (`profiled`: the last generation written).
+fn params(
+    ctx: &PolicyCtx<'_>,
+    ports: &Ports<'_>,
+    profiled: &mut Option<u64>,
+) -> Result<bool, RoleError> {
     let every = ctx.config.run.checkpoint_every.max(1);
     while let Some(sample) = ports.params_rx.try_receive()? {
         let recv_ns = now_ns();
@@ -215,13 +223,14 @@ fn params(ctx: &PolicyCtx<'_>, ports: &Ports<'_>) -> Result<bool, RoleError> {
             }
             Params::Duplicate => continue,
             Params::Accepted { replaced } => {
-                // Once a generation: a worker host's parts of one generation
-                // are many batches, and only the first starts at set 0.
+                // Once a generation: a worker host's parts of one
+                // generation are many batches.
                 if h.phase == Phase::Train as u32
                     && h.generation.is_multiple_of(every)
-                    && h.reserved == 0
+                    && *profiled != Some(h.generation)
                 {
                     ctx.prof.write();
+                    *profiled = Some(h.generation);
                 }
                 if let Some(old) = replaced {
                     tracing::warn!(
