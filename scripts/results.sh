@@ -29,11 +29,13 @@ declare -A dest=(
     [probe-fds-sigma01]=results/clustering/probe-fds-sigma01
     [probe-fds-onestep-sigma01]=results/clustering/probe-fds-onestep-sigma01
     [fds-sigma05]=results/clustering/fds-sigma05
+    [fds-sigma05-n40]=results/clustering/fds-sigma05-n40
     [mujoco-fgnn]=results/mujoco/fgnn
     [walker-comparison]=results/mujoco/walker-comparison
     [probe-walker-reward]=results/mujoco/probe-walker-reward
     [probe-walker-small-sigma]=results/mujoco/probe-walker-small-sigma
     [probe-walker-optimizer]=results/mujoco/probe-walker-optimizer
+    [probe-humanoid-plateau]=results/mujoco/probe-humanoid-plateau
 )
 names=("$@")
 [ ${#names[@]} -gt 0 ] || names=("${!dest[@]}")
