@@ -36,6 +36,8 @@ declare -A dest=(
     [probe-walker-small-sigma]=results/mujoco/probe-walker-small-sigma
     [probe-walker-optimizer]=results/mujoco/probe-walker-optimizer
     [probe-humanoid-plateau]=results/mujoco/probe-humanoid-plateau
+    [probe-velocity-scale]=results/mujoco/probe-velocity-scale
+    [humanoid-vel]=results/mujoco/humanoid-vel
 )
 names=("$@")
 [ ${#names[@]} -gt 0 ] || names=("${!dest[@]}")
