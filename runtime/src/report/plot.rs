@@ -68,8 +68,18 @@ const COLORS: [RGBColor; 8] = [
     RGBColor(23, 190, 207),
 ];
 
-/// An x tick: `1.5M`, `200k`, `40`.
+/// A tick label: `1.5M`, `200k`, `40`, `0.25`. A tick that rounds to zero
+/// reads `0`, never `-0.00` (plotters places ticks at sums of floats, so the
+/// one at zero can be a tiny negative number).
 fn short_number(x: f64) -> String {
+    let label = tick_label(x);
+    match label.strip_prefix('-') {
+        Some(rest) if rest.chars().all(|c| c == '0' || c == '.') => rest.to_string(),
+        _ => label,
+    }
+}
+
+fn tick_label(x: f64) -> String {
     let a = x.abs();
     if a >= 1e6 {
         format!("{:.1}M", x / 1e6)
@@ -216,4 +226,21 @@ pub(crate) fn write_figure(dir: &Path, fig: &Figure) -> Result<(PathBuf, PathBuf
     draw(BitMapBackend::new(&png, dims).into_drawing_area(), fig)
         .map_err(|m| ReportError::write(&png, m))?;
     Ok((svg, png))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::short_number;
+
+    #[test]
+    fn tick_labels_are_short_and_zero_has_no_sign() {
+        assert_eq!(short_number(1.5e6), "1.5M");
+        assert_eq!(short_number(2e5), "200k");
+        assert_eq!(short_number(2500.0), "2.5k");
+        assert_eq!(short_number(40.0), "40");
+        assert_eq!(short_number(0.25), "0.25");
+        assert_eq!(short_number(-0.1), "-0.10");
+        assert_eq!(short_number(-1e-17), "0.00");
+        assert_eq!(short_number(-0.0), "0");
+    }
 }
