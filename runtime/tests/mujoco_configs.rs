@@ -49,6 +49,10 @@ fn configs_hold_the_paper_settings() {
             panic!("{name}: not a MuJoCo config")
         };
         assert_eq!((e.frame_skip, e.max_steps), (4, 1000));
+        // The one departure: Humanoid scales its observation velocities
+        // (README, "Where we depart"); the other agents see them raw.
+        let velocity_scale = if name == "humanoid" { 0.1 } else { 1.0 };
+        assert_eq!(e.velocity_scale, velocity_scale, "{name}");
         assert!(c.notes().is_empty(), "{name}: {:?}", c.notes());
         let (_, policy) = build_parts(&c).unwrap();
         let h = policy.hierarchy();
