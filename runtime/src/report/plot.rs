@@ -69,8 +69,8 @@ const COLORS: [RGBColor; 8] = [
 ];
 
 /// A tick label: `1.5M`, `200k`, `40`, `0.25`. A tick that rounds to zero
-/// reads `0`, never `-0.00` (plotters places ticks at sums of floats, so the
-/// one at zero can be a tiny negative number).
+/// has no sign (`0.00`, not `-0.00`): plotters places ticks at sums of
+/// floats, so the one at zero can be a tiny negative number.
 fn short_number(x: f64) -> String {
     let label = tick_label(x);
     match label.strip_prefix('-') {
