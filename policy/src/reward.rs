@@ -1,8 +1,9 @@
 //! Per-level rewards: the intrinsic reward for following goals, and the
 //! per-level returns that each level's optimiser is told.
 //!
-//! Level `l` below the top earns, per step, `scale * r_int_l + r_ext`; the
-//! top level earns `r_ext` alone (flat models have only that level).
+//! Level `l` below the top earns, per step, `scale * r_int_l + r_ext` (or
+//! `scale * r_int_l` alone under reward hiding); the top level earns `r_ext`
+//! alone (flat models have only that level).
 
 use serde::{Deserialize, Serialize};
 
@@ -33,6 +34,12 @@ pub struct RewardConfig {
     /// No intrinsic reward on the terminal step (MuJoCo).
     #[serde(default)]
     pub zero_on_terminal: bool,
+    /// Add the extrinsic reward to the levels below the top, as the paper
+    /// does (false: reward hiding, Dayan & Hinton 1992: only the top level
+    /// sees the environment's reward, the levels below earn their intrinsic
+    /// reward alone; the paper names it as the alternative, section 3).
+    #[serde(default = "yes")]
+    pub extrinsic_below_top: bool,
 }
 
 fn yes() -> bool {
@@ -65,7 +72,11 @@ impl LevelReturns {
         let top = self.returns.len() - 1;
         let use_int = config.intrinsic && !(terminated && config.zero_on_terminal);
         for (l, ret) in self.returns.iter_mut().enumerate() {
-            let mut r = r_ext as f64;
+            let mut r = if l == top || config.extrinsic_below_top {
+                r_ext as f64
+            } else {
+                0.0
+            };
             if l < top && use_int {
                 r += (config.scale * r_int[l]) as f64;
             }
@@ -78,5 +89,46 @@ impl LevelReturns {
     pub fn clear(&mut self) {
         self.returns.fill(0.0);
         self.steps = 0;
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn config(extrinsic_below_top: bool) -> RewardConfig {
+        RewardConfig {
+            intrinsic: true,
+            kind: IntrinsicKind::Cosine,
+            scale: 2.0,
+            zero_on_terminal: true,
+            extrinsic_below_top,
+        }
+    }
+
+    #[test]
+    fn levels_below_the_top_earn_both_rewards_by_default() {
+        let mut r = LevelReturns::new(3);
+        r.add_step(&config(true), 10.0, &[1.5, 0.5], false);
+        assert_eq!(r.returns, vec![13.0, 11.0, 10.0]);
+        // The terminal step earns no intrinsic reward.
+        r.add_step(&config(true), 1.0, &[1.5, 0.5], true);
+        assert_eq!(r.returns, vec![14.0, 12.0, 11.0]);
+        assert_eq!(r.steps, 2);
+    }
+
+    #[test]
+    fn reward_hiding_leaves_the_extrinsic_reward_to_the_top() {
+        let mut r = LevelReturns::new(3);
+        r.add_step(&config(false), 10.0, &[1.5, 0.5], false);
+        assert_eq!(r.returns, vec![3.0, 1.0, 10.0]);
+        r.add_step(&config(false), 1.0, &[1.5, 0.5], true);
+        assert_eq!(r.returns, vec![3.0, 1.0, 11.0]);
+    }
+
+    #[test]
+    fn an_old_reward_table_parses_with_the_extrinsic_reward_below_the_top() {
+        let c: RewardConfig = toml::from_str("kind = \"cosine\"").unwrap();
+        assert!(c.extrinsic_below_top && c.intrinsic && c.scale == 1.0);
     }
 }

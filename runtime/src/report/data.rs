@@ -116,9 +116,10 @@ impl RunData {
 
     /// Mean intrinsic reward per step of level `l` (below the top) in each
     /// generation's evaluation, before `reward.scale`: the level's return
-    /// less the top level's (their difference is the scaled intrinsic sum)
-    /// over the evaluation's mean episode length. Empty when the run has no
-    /// such level or no intrinsic reward.
+    /// less the top level's (their difference is the scaled intrinsic sum;
+    /// under reward hiding the level's return is that sum alone) over the
+    /// evaluation's mean episode length. Empty when the run has no such
+    /// level or no intrinsic reward.
     pub(crate) fn intrinsic_per_step(&self, l: usize) -> Vec<f64> {
         let levels = self.metrics.levels();
         let rw = &self.config.reward;
@@ -133,8 +134,9 @@ impl RunData {
         (0..mine.len())
             .map(|g| {
                 let length = (steps[g] - train[g]) / episodes;
+                let extrinsic = if rw.extrinsic_below_top { top[g] } else { 0.0 };
                 if length > 0.0 {
-                    (mine[g] - top[g]) / rw.scale as f64 / length
+                    (mine[g] - extrinsic) / rw.scale as f64 / length
                 } else {
                     f64::NAN
                 }
@@ -469,4 +471,49 @@ pub(crate) fn running_mean(values: &[f64], window: usize) -> Vec<f64> {
 pub fn median(values: &[f64]) -> f64 {
     let mut v: Vec<f64> = values.iter().copied().filter(|x| x.is_finite()).collect();
     stats(&mut v).map_or(f64::NAN, |s| s.0)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A two-level run whose one evaluation episode (of 10 steps) returned
+    /// `workers` to the workers and 5 to the top.
+    fn run(extrinsic_below_top: bool, workers: f64) -> RunData {
+        let config = RunConfig::load(
+            &Path::new(env!("CARGO_MANIFEST_DIR")).join("../configs/clustering/fgnn.toml"),
+            &[
+                "run.eval_episodes=1".into(),
+                "reward.scale=0.5".into(),
+                format!("reward.extrinsic_below_top={extrinsic_below_top}"),
+            ],
+        )
+        .unwrap();
+        let csv = format!(
+            "generation,env_steps,train_env_steps,eval_return_l0,eval_return_l1\n0,110,100,{workers},5\n"
+        );
+        RunData {
+            name: "r".into(),
+            group: "r".into(),
+            seed: 1,
+            config,
+            metrics: MetricsTable::parse(&csv, "metrics.csv").unwrap(),
+            status: None,
+            dir: PathBuf::new(),
+            cell: None,
+        }
+    }
+
+    #[test]
+    fn the_intrinsic_reward_is_the_level_return_less_the_top_return() {
+        // (6 - 5) / 0.5 over 10 steps.
+        assert_eq!(run(true, 6.0).intrinsic_per_step(0), vec![0.2]);
+        assert!(run(true, 6.0).intrinsic_per_step(1).is_empty());
+    }
+
+    #[test]
+    fn under_reward_hiding_the_intrinsic_reward_is_the_whole_return() {
+        // 6 / 0.5 over 10 steps.
+        assert_eq!(run(false, 6.0).intrinsic_per_step(0), vec![1.2]);
+    }
 }

@@ -552,6 +552,7 @@ mod tests {
             kind: IntrinsicKind::Cosine,
             scale: 1.0,
             zero_on_terminal: true,
+            extrinsic_below_top: true,
         };
         let counts = policy.param_counts();
         let mut s = Scheduler::new(
