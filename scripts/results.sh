@@ -38,6 +38,8 @@ declare -A dest=(
     [probe-humanoid-plateau]=results/mujoco/probe-humanoid-plateau
     [probe-velocity-scale]=results/mujoco/probe-velocity-scale
     [humanoid-vel]=results/mujoco/humanoid-vel
+    [probe-goal-following]=results/mujoco/probe-goal-following
+    [probe-humanoid-second-plateau]=results/mujoco/probe-humanoid-second-plateau
 )
 names=("$@")
 [ ${#names[@]} -gt 0 ] || names=("${!dest[@]}")

@@ -36,6 +36,8 @@ pub mod metrics;
 pub mod processes;
 pub mod profile;
 #[cfg(feature = "mujoco")]
+pub mod reach;
+#[cfg(feature = "mujoco")]
 pub mod render;
 pub mod report;
 pub mod roles;

@@ -130,7 +130,8 @@ enum Command {
         frames: usize,
     },
     /// Analyses: the goals of a trajectory (`fgrl eval RUN --trajectory FILE`),
-    /// the step-size sensitivity of a config.
+    /// how far workers can reach their goals, the step-size sensitivity of a
+    /// config.
     Analyse {
         #[command(subcommand)]
         what: Analysis,
@@ -222,6 +223,23 @@ enum Analysis {
         /// Running mean over this many steps (the paper: 50).
         #[arg(long, default_value_t = 50)]
         smooth: usize,
+    },
+    /// How far each worker's own action can turn its state change towards
+    /// its goal, step by step, in one evaluation episode of a MuJoCo run's
+    /// best parameters (can the workers follow their goals at all?).
+    #[cfg(feature = "mujoco")]
+    Reach {
+        /// Run folder (or sweep cell).
+        run_dir: PathBuf,
+        /// Evaluation seed (the episode of `fgrl eval --seed SEED`).
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        /// Candidate actions per worker and step, evenly over [-1, 1].
+        #[arg(long, default_value_t = 21)]
+        actions: usize,
+        /// Write the per-worker table as CSV here.
+        #[arg(long)]
+        csv: Option<PathBuf>,
     },
     /// How much a CMA-ES step size changes each level's outputs at a fresh
     /// run's means (argmax goals or actions changed; relative change of
@@ -484,6 +502,30 @@ fn analyse_cmd(what: Analysis) -> Result<()> {
                 a.figure.display(),
                 a.csv.display()
             );
+            Ok(())
+        }
+        #[cfg(feature = "mujoco")]
+        Analysis::Reach {
+            run_dir,
+            seed,
+            actions,
+            csv,
+        } => {
+            let r = fgrl_runtime::reach::reach(&run_dir, seed, actions)?;
+            println!(
+                "{}: one evaluation episode ({} steps), {} candidate actions per worker and step; the workers' intrinsic reward {:.3} per step; replay check {:.1e}",
+                run_dir.display(),
+                r.steps,
+                r.actions,
+                r.intrinsic_per_step,
+                r.replay_error
+            );
+            print!("{}", r.markdown());
+            if let Some(path) = csv {
+                std::fs::write(&path, r.csv())
+                    .with_context(|| format!("cannot write {}", path.display()))?;
+                println!("csv {}", path.display());
+            }
             Ok(())
         }
         Analysis::Sigma {
