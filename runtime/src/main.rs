@@ -521,12 +521,7 @@ fn analyse_cmd(what: Analysis) -> Result<()> {
                 r.replay_error
             );
             print!("{}", r.markdown());
-            if let Some(path) = csv {
-                std::fs::write(&path, r.csv())
-                    .with_context(|| format!("cannot write {}", path.display()))?;
-                println!("csv {}", path.display());
-            }
-            Ok(())
+            write_table_csv(csv.as_deref(), &r.csv())
         }
         Analysis::Sigma {
             config,
@@ -556,14 +551,18 @@ fn analyse_cmd(what: Analysis) -> Result<()> {
                 r.config_sigma0
             );
             print!("{}", r.markdown());
-            if let Some(path) = csv {
-                std::fs::write(&path, r.csv())
-                    .with_context(|| format!("cannot write {}", path.display()))?;
-                println!("csv {}", path.display());
-            }
-            Ok(())
+            write_table_csv(csv.as_deref(), &r.csv())
         }
     }
+}
+
+/// Writes an analysis's table as CSV when asked to (`--csv PATH`).
+fn write_table_csv(path: Option<&Path>, text: &str) -> Result<()> {
+    if let Some(path) = path {
+        std::fs::write(path, text).with_context(|| format!("cannot write {}", path.display()))?;
+        println!("csv {}", path.display());
+    }
+    Ok(())
 }
 
 fn train_cmd(

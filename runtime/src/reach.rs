@@ -41,7 +41,7 @@ use fgrl_sim::Env;
 
 use crate::config::RunConfig;
 use crate::rollout::{build_parts, EnvPrototype, EpisodeCursor, Next};
-use crate::train::{files, load_best, run_folder_config, TrainError};
+use crate::train::{load_best_for, run_folder_config, TrainError};
 use crate::trajectory::eval_episode_seed;
 
 /// The limb-state column groups of SMP's observation row
@@ -190,14 +190,8 @@ pub fn reach(run_dir: &Path, seed: u64, actions: usize) -> Result<ReachReport, R
             "reach needs a feudal model (FGNN or FDS): workers with goals",
         ));
     }
-    let best = load_best(run_dir)?;
+    let best = load_best_for(run_dir, &policy)?;
     let params: Vec<&[f32]> = best.params.iter().map(|p| p.as_slice()).collect();
-    policy
-        .check_params(&params)
-        .map_err(|e| TrainError::RunDir {
-            path: run_dir.join(files::BEST).display().to_string(),
-            message: e.to_string(),
-        })?;
     Ok(reach_episode(
         &policy,
         &params,

@@ -27,7 +27,7 @@ use serde_json::{json, Value};
 
 use crate::config::RunConfig;
 use crate::rollout::{Slot, StepView};
-use crate::train::{build_parts, files, load_best, TrainError};
+use crate::train::{build_parts, load_best_for, TrainError};
 use fgrl_ipc::seeds::mix_seed;
 
 /// Format name in the header line.
@@ -96,14 +96,8 @@ pub fn write_trajectory(
     let config = RunConfig::load(&crate::train::run_folder_config(run_dir)?, &[])
         .map_err(TrainError::from)?;
     let (proto, policy) = build_parts(&config).map_err(TrainError::from)?;
-    let best = load_best(run_dir)?;
+    let best = load_best_for(run_dir, &policy)?;
     let params: Vec<&[f32]> = best.params.iter().map(|p| p.as_slice()).collect();
-    policy
-        .check_params(&params)
-        .map_err(|e| TrainError::RunDir {
-            path: run_dir.join(files::BEST).display().to_string(),
-            message: e.to_string(),
-        })?;
     let io = |cause| TrajectoryError::Io {
         path: out.display().to_string(),
         cause,

@@ -15,8 +15,8 @@ use crate::rollout::{EnvPrototype, EpisodeResult};
 use fgrl_ipc::seeds::mix_seed;
 
 use super::batch::{run_episodes, thread_pool};
-use super::error::{run_dir_err, TrainError};
-use super::folder::{files, load_best, run_folder_config};
+use super::error::TrainError;
+use super::folder::{load_best_for, run_folder_config};
 use crate::rollout::build_parts;
 
 /// Summary of an evaluation of one parameter set.
@@ -95,11 +95,7 @@ pub fn eval_run(
 ) -> Result<(BestParams, EvalSummary), TrainError> {
     let config = RunConfig::load(&run_folder_config(run_dir)?, &[])?;
     let (proto, policy) = build_parts(&config)?;
-    let best = load_best(run_dir)?;
-    let refs: Vec<&[f32]> = best.params.iter().map(|p| p.as_slice()).collect();
-    policy
-        .check_params(&refs)
-        .map_err(|e| run_dir_err(&run_dir.join(files::BEST), e))?;
+    let best = load_best_for(run_dir, &policy)?;
     let pool = thread_pool(config.run.threads)?;
     let seeds: Vec<u64> = (0..episodes as u64)
         .map(|i| mix_seed(&[seed, 3, i]))

@@ -6,6 +6,7 @@ use std::path::{Path, PathBuf};
 
 use serde::{Deserialize, Serialize};
 
+use fgrl_policy::Policy;
 use fgrl_trainer::checkpoint::write_atomic;
 use fgrl_trainer::BestParams;
 
@@ -97,6 +98,18 @@ pub fn load_best(run_dir: &Path) -> Result<BestParams, TrainError> {
         }
     })?;
     serde_json::from_slice(&bytes).map_err(|e| run_dir_err(&path, format!("malformed ({e})")))
+}
+
+/// Loads `best.json` of a run folder and checks its blocks fit `policy`
+/// (the policy its config builds): a best file of another model is an error
+/// naming the file.
+pub fn load_best_for(run_dir: &Path, policy: &Policy) -> Result<BestParams, TrainError> {
+    let best = load_best(run_dir)?;
+    let refs: Vec<&[f32]> = best.params.iter().map(|p| p.as_slice()).collect();
+    policy
+        .check_params(&refs)
+        .map_err(|e| run_dir_err(&run_dir.join(files::BEST), e))?;
+    Ok(best)
 }
 
 /// Writes `run.json`.

@@ -26,4 +26,6 @@ pub use batch::{check_finite, BatchPhase, EpisodeBatch, EpisodeRunner, PoolRunne
 pub use error::TrainError;
 pub use evaluation::{eval_run, evaluate, summarize, EvalSummary};
 pub use experiment::{initial_means, Experiment};
-pub use folder::{files, load_best, mark_failed_start, run_folder_config, RunStatus};
+pub use folder::{
+    files, load_best, load_best_for, mark_failed_start, run_folder_config, RunStatus,
+};
