@@ -57,6 +57,11 @@ pub(crate) struct Figure {
     pub panels: Vec<Panel>,
 }
 
+/// Above this many points a curve is drawn 1 pixel wide: plotters' bitmap
+/// backend strokes wider polylines as polygons whose corners at sharp
+/// zigzags (noisy curves of several hundred generations) shoot far past
+/// the data, above a panel's top.
+const DENSE_POINTS: usize = 300;
 const COLORS: [RGBColor; 8] = [
     RGBColor(31, 119, 180),
     RGBColor(214, 39, 40),
@@ -173,10 +178,11 @@ fn draw<DB: DrawingBackend>(root: DrawingArea<DB, Shift>, fig: &Figure) -> Resul
                     color.mix(0.18).filled(),
                 )))
                 .map_err(e)?;
+            let width = if b.x.len() > DENSE_POINTS { 1 } else { 2 };
             let line = chart
                 .draw_series(LineSeries::new(
                     b.x.iter().copied().zip(b.median.iter().copied()),
-                    color.stroke_width(2),
+                    color.stroke_width(width),
                 ))
                 .map_err(e)?;
             if !s.label.is_empty() {
@@ -230,7 +236,71 @@ pub(crate) fn write_figure(dir: &Path, fig: &Figure) -> Result<(PathBuf, PathBuf
 
 #[cfg(test)]
 mod tests {
-    use super::short_number;
+    use super::*;
+
+    /// The topmost pixel row holding the first series' blue, in a PNG-backend
+    /// drawing of three panels (a report's narrow ones) over y in [0, 1],
+    /// each with `median` as its curve.
+    fn topmost_blue_row(median: Vec<f64>) -> usize {
+        register_font();
+        let n = median.len();
+        let fig = Figure {
+            stem: "t".into(),
+            title: "t".into(),
+            x_label: "x".into(),
+            y_label: "y".into(),
+            y_range: Some((0.0, 1.0)),
+            panels: vec![
+                Panel {
+                    title: "p".into(),
+                    series: vec![Series {
+                        label: String::new(),
+                        band: Band {
+                            x: (0..n).map(|i| i as f64).collect(),
+                            min: median.clone(),
+                            max: median.clone(),
+                            median,
+                        },
+                    }],
+                };
+                3
+            ],
+        };
+        let (w, h) = size(&fig);
+        let mut buf = vec![0u8; (w * h * 3) as usize];
+        draw(
+            BitMapBackend::with_buffer(&mut buf, (w, h)).into_drawing_area(),
+            &fig,
+        )
+        .unwrap();
+        buf.chunks_exact(3 * w as usize)
+            .position(|row| {
+                row.chunks_exact(3)
+                    .any(|p| i32::from(p[2]) - i32::from(p[0]) > 60)
+            })
+            .expect("the curve is drawn")
+    }
+
+    #[test]
+    fn a_dense_zigzag_stays_inside_its_range() {
+        // A flat curve at the top of the range marks the panel's top.
+        let top = topmost_blue_row(vec![1.0; 600]);
+        // 600 generations of a noisy NMI curve: flat runs at 0.5 (points
+        // that fall on the same pixel) broken by jumps to 1 and to 0.
+        let zigzag = topmost_blue_row(
+            (0..600u64)
+                .map(|i| match (i * 7919 + 13) % 11 {
+                    0 | 1 => 1.0,
+                    2 => 0.0,
+                    _ => 0.5,
+                })
+                .collect(),
+        );
+        assert!(
+            zigzag + 2 >= top,
+            "the zigzag reaches row {zigzag}, the range's top is row {top}"
+        );
+    }
 
     #[test]
     fn tick_labels_are_short_and_zero_has_no_sign() {
