@@ -21,7 +21,7 @@ pub mod reward;
 
 pub use hierarchy::{Hierarchy, HierarchyError, HierarchyLevel};
 pub use model::{Aggregation, GoalActivation, ModelConfig, ModelKind, Policy, PolicyState};
-pub use reward::{IntrinsicKind, LevelReturns, RewardConfig};
+pub use reward::{change_alignment, IntrinsicKind, LevelReturns, RewardConfig};
 
 /// Errors of policy construction and use.
 #[derive(Debug, thiserror::Error)]

@@ -13,7 +13,7 @@ use fgrl_sim::{ActionSpace, EnvSpec};
 use crate::fastmath;
 use crate::hierarchy::Hierarchy;
 use crate::nn::{argmax, dot, softmax_inplace, tanh_inplace, LayoutBuilder, Linear, Mlp};
-use crate::reward::IntrinsicKind;
+use crate::reward::{change_alignment, IntrinsicKind};
 use crate::PolicyError;
 
 /// Deepest hierarchy supported.
@@ -899,15 +899,8 @@ impl Policy {
                     let s1 = &next_obs[i * self.obs_dim..i * self.obs_dim + sd];
                     let s0 = &st.prev_state[i * sd..(i + 1) * sd];
                     let g = &st.goals[0][i * gd..(i + 1) * gd];
-                    let (mut gg, mut dd, mut gdot) = (0.0, 0.0, 0.0);
-                    for k in 0..sd.min(gd) {
-                        let d = s1[k] - s0[k];
-                        gg += g[k] * g[k];
-                        dd += d * d;
-                        gdot += g[k] * d;
-                    }
-                    if gg > 0.0 && dd > 0.0 {
-                        sum += 1.0 + gdot / (gg.sqrt() * dd.sqrt());
+                    if let Some(cos) = change_alignment(g, s0, s1) {
+                        sum += 1.0 + cos;
                     }
                 }
                 out[0] = sum / self.num_nodes as f32;

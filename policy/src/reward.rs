@@ -18,6 +18,20 @@ pub enum IntrinsicKind {
     Cosine,
 }
 
+/// `cos(g, s1 − s0)` over the values all three slices have: a MuJoCo
+/// worker's intrinsic reward less 1 ([`IntrinsicKind::Cosine`]). `None`
+/// when the goal or the change is zero: the reward then pays nothing.
+pub fn change_alignment(g: &[f32], s0: &[f32], s1: &[f32]) -> Option<f32> {
+    let (mut gg, mut dd, mut gd) = (0.0f32, 0.0f32, 0.0f32);
+    for ((&g, &a), &b) in g.iter().zip(s0).zip(s1) {
+        let d = b - a;
+        gg += g * g;
+        dd += d * d;
+        gd += g * d;
+    }
+    (gg > 0.0 && dd > 0.0).then(|| gd / (gg.sqrt() * dd.sqrt()))
+}
+
 /// The reward scheme of a run (the `[reward]` table of a run config).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]

@@ -35,7 +35,7 @@
 use std::fmt::Write as _;
 use std::path::Path;
 
-use fgrl_policy::Policy;
+use fgrl_policy::{change_alignment, Policy};
 use fgrl_sim::mujoco::ModularMujocoEnv;
 use fgrl_sim::Env;
 
@@ -243,16 +243,11 @@ pub fn reach_episode(
     let mut group_steps = 0usize;
     let (mut replay_error, mut intrinsic_sum) = (0.0f64, 0.0f64);
     let mut steps = 0usize;
-    let delta = |after: &[f32], before: &[f32], i: usize| -> Vec<f64> {
-        (0..sd)
-            .map(|c| f64::from(after[i * obs_dim + c]) - f64::from(before[i * obs_dim + c]))
-            .collect()
-    };
+    let row = |o: &[f32], i: usize| -> Vec<f32> { o[i * obs_dim..i * obs_dim + sd].to_vec() };
     loop {
         cursor.act(policy, params, &obs, &mut act);
         let goals = cursor.state().goals(0);
         let gd = goals.len() / n;
-        let m = sd.min(gd);
         let (qpos, qvel) = (main.qpos().to_vec(), main.qvel().to_vec());
         let mut step_from = |actions: &[f32], out: &mut [f32]| {
             branch.set_state(&qpos, &qvel);
@@ -260,34 +255,37 @@ pub fn reach_episode(
         };
         // The policy's own actions, on the branch (the replay check).
         step_from(&act, &mut branch_obs);
-        let own_delta: Vec<Vec<f64>> = (0..n).map(|i| delta(&branch_obs, &obs, i)).collect();
+        let own_after: Vec<Vec<f32>> = (0..n).map(|i| row(&branch_obs, i)).collect();
         let outcome = main.step(&act, &mut next);
-        for (i, d_own) in own_delta.iter().enumerate() {
+        for (i, s_own) in own_after.iter().enumerate() {
             let g = &goals[i * gd..(i + 1) * gd];
-            let c_own = cosine(g, &d_own[..m]);
-            let c_real = cosine(g, &delta(&next, &obs, i)[..m]);
+            let s0 = row(&obs, i);
+            let d_own = difference(s_own, &s0);
+            let c_own = cosine(g, &s0, s_own);
+            let c_real = cosine(g, &s0, &row(&next, i));
             replay_error = replay_error.max((c_own - c_real).abs());
             let (mut best, mut worst) = (c_own, c_own);
             let (mut swing, mut aligned) = (0.0, 0.0);
             if actuated[i] {
                 trial.copy_from_slice(&act);
+                // The state after the smallest and the largest torque.
                 let mut ends = (Vec::new(), Vec::new());
                 for (j, &a) in grid.iter().enumerate() {
                     trial[i] = a;
                     step_from(&trial, &mut branch_obs);
-                    let d = delta(&branch_obs, &obs, i);
-                    let c = cosine(g, &d[..m]);
+                    let s1 = row(&branch_obs, i);
+                    let c = cosine(g, &s0, &s1);
                     best = best.max(c);
                     worst = worst.min(c);
                     if j == 0 {
-                        ends.0 = d;
+                        ends.0 = s1;
                     } else if j == k - 1 {
-                        ends.1 = d;
+                        ends.1 = s1;
                     }
                 }
-                let diff: Vec<f64> = ends.1.iter().zip(&ends.0).map(|(a, b)| a - b).collect();
-                swing = norm(&diff);
-                aligned = cosine(g, &diff[..m]).abs();
+                // Δs(+1) − Δs(−1) is s(+1) − s(−1).
+                swing = norm(&difference(&ends.1, &ends.0));
+                aligned = cosine(g, &ends.0, &ends.1).abs();
                 let total: f64 = d_own.iter().map(|x| x * x).sum();
                 if total > 0.0 {
                     for (share, (_, cols)) in group.iter_mut().zip(COLUMN_GROUPS.iter()) {
@@ -302,7 +300,7 @@ pub fn reach_episode(
             s[1] += best;
             s[2] += worst;
             s[3] += swing;
-            s[4] += norm(d_own);
+            s[4] += norm(&d_own);
             s[5] += aligned;
         }
         steps += 1;
@@ -355,19 +353,18 @@ fn norm(x: &[f64]) -> f64 {
     x.iter().map(|v| v * v).sum::<f64>().sqrt()
 }
 
-/// The cosine the intrinsic reward uses; −1 when either vector is zero
-/// (the reward then pays the node nothing, as `1 + cos` with cos = −1).
-fn cosine(g: &[f32], d: &[f64]) -> f64 {
-    let (mut gg, mut dd, mut gd) = (0.0, 0.0, 0.0);
-    for (&gv, &dv) in g.iter().zip(d) {
-        let gv = f64::from(gv);
-        gg += gv * gv;
-        dd += dv * dv;
-        gd += gv * dv;
-    }
-    if gg > 0.0 && dd > 0.0 {
-        gd / (gg.sqrt() * dd.sqrt())
-    } else {
-        -1.0
-    }
+/// `after − before`, in f64.
+fn difference(after: &[f32], before: &[f32]) -> Vec<f64> {
+    after
+        .iter()
+        .zip(before)
+        .map(|(&a, &b)| f64::from(a) - f64::from(b))
+        .collect()
+}
+
+/// The cosine the intrinsic reward uses ([`change_alignment`]); −1 when the
+/// goal or the change is zero (the reward then pays the node nothing, as
+/// `1 + cos` with cos = −1).
+fn cosine(g: &[f32], s0: &[f32], s1: &[f32]) -> f64 {
+    change_alignment(g, s0, s1).map_or(-1.0, f64::from)
 }
