@@ -216,6 +216,19 @@ fn csv_field(v: &str) -> String {
     }
 }
 
+/// A cell folder's `config.toml` as this build reads it: keys added to the
+/// config since the cell ran appear with their defaults, so a new key that
+/// keeps the old behaviour is no difference. A file this build no longer
+/// accepts (a removed key, a new rule) is compared as written, so the
+/// difference is named rather than hidden.
+pub(crate) fn stored_config_as_read(text: &str) -> Result<toml::Table, String> {
+    let written: toml::Table = text.parse().map_err(|e| format!("malformed ({e})"))?;
+    Ok(RunConfig::from_toml_str(text, "", &[], None)
+        .ok()
+        .and_then(|c| c.to_toml().parse().ok())
+        .unwrap_or(written))
+}
+
 /// Differences between two resolved configs as `key: was A, now B`,
 /// leaving out [`SCHEDULE_KEYS`].
 pub(crate) fn config_differences(was: &toml::Table, now: &toml::Table) -> Vec<String> {
@@ -296,9 +309,8 @@ impl SweepPlan {
             let cell_dir = dir.join(&cell.name);
             let (mut status, generations_done, env_steps_done) = folder_state(&cell_dir);
             if let Ok(text) = std::fs::read_to_string(cell_dir.join(files::CONFIG)) {
-                let was: toml::Table = text.parse().map_err(|e| {
-                    io_err(&cell_dir.join(files::CONFIG), format!("malformed ({e})"))
-                })?;
+                let was = stored_config_as_read(&text)
+                    .map_err(|e| io_err(&cell_dir.join(files::CONFIG), e))?;
                 let now: toml::Table = cfg.to_toml().parse().expect("a config's own TOML parses");
                 let d = config_differences(&was, &now);
                 if !d.is_empty() {
@@ -799,5 +811,39 @@ mod tests {
             ]
         );
         assert!(config_differences(&was, &was).is_empty());
+    }
+
+    #[test]
+    fn a_key_added_since_a_cell_ran_is_read_with_its_default() {
+        let base = std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
+            .join("../configs/clustering/fgnn.toml");
+        let cfg = RunConfig::load(&base, &[]).unwrap();
+        let now: toml::Table = cfg.to_toml().parse().unwrap();
+        // The folder of a cell run before `reward.extrinsic_below_top` existed.
+        let mut old = now.clone();
+        let reward = old["reward"].as_table_mut().unwrap();
+        assert_eq!(reward.remove("extrinsic_below_top"), Some(true.into()));
+        let old_text = toml::to_string(&old).unwrap();
+        let was = stored_config_as_read(&old_text).unwrap();
+        assert!(config_differences(&was, &now).is_empty());
+        // A real change is still named, with the default filled in.
+        old["reward"]
+            .as_table_mut()
+            .unwrap()
+            .insert("scale".into(), 0.5.into());
+        let was = stored_config_as_read(&toml::to_string(&old).unwrap()).unwrap();
+        let d = config_differences(&was, &now);
+        assert_eq!(d.len(), 1, "{d:?}");
+        assert!(d[0].starts_with("reward.scale: was 0.5"), "{d:?}");
+        // A file this build refuses is compared as written.
+        old["reward"]
+            .as_table_mut()
+            .unwrap()
+            .insert("no_such_key".into(), 1.into());
+        let was = stored_config_as_read(&toml::to_string(&old).unwrap()).unwrap();
+        assert!(config_differences(&was, &now)
+            .iter()
+            .any(|d| d == "reward.no_such_key: was 1, now unset"));
+        assert!(stored_config_as_read("[run").is_err());
     }
 }
