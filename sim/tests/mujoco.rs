@@ -975,3 +975,49 @@ fn velocity_scale_scales_only_the_velocity_columns() {
     let e = ModularMujocoEnv::new(&cfg).unwrap_err().to_string();
     assert!(e.contains("velocity_scale"), "{e}");
 }
+
+/// `walker_7_split.xml` (the legs 0.1 either side in y) has the same
+/// dynamics as `walker_7_main.xml`, step for step, and differs only in the
+/// legs' y position column: it breaks the symmetry of the two legs'
+/// observation rows and nothing else.
+#[test]
+fn the_split_walker_moves_as_the_main_one_and_differs_in_leg_y_only() {
+    let mut main = env(Agent::Walker7);
+    let mut cfg = MujocoConfig::new(Agent::Walker7);
+    cfg.model_file = Some(
+        std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
+            .join("../configs/morphologies/walker_7_split.xml"),
+    );
+    let mut split = ModularMujocoEnv::new(&cfg).unwrap();
+    let (a, b) = (episode(&mut main, 9, 300), episode(&mut split, 9, 300));
+    assert_eq!(a.1, b.1, "rewards");
+    assert!(a.1.len() > 50, "the episode ran ({} steps)", a.1.len());
+    let nodes = main.spec().graph.num_nodes();
+    let names = [
+        "torso", "left1", "left2", "left3", "right1", "right2", "right3",
+    ];
+    assert_eq!(nodes, names.len());
+    for (t, (fa, fb)) in
+        a.0.chunks(nodes * OBS_DIM)
+            .zip(b.0.chunks(nodes * OBS_DIM))
+            .enumerate()
+    {
+        for (node, name) in names.iter().enumerate() {
+            let (ra, rb) = (row(fa, node), row(fb, node));
+            let dy = match name.chars().next() {
+                Some('l') => 0.1,
+                Some('r') => -0.1,
+                _ => 0.0,
+            };
+            assert!(
+                (rb[1] - ra[1] - dy).abs() < 1e-6,
+                "step {t} {name} y: {} vs {}",
+                rb[1],
+                ra[1]
+            );
+            for c in (0..OBS_DIM).filter(|&c| c != 1) {
+                assert_eq!(ra[c], rb[c], "step {t} {name} col {c}");
+            }
+        }
+    }
+}
