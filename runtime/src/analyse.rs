@@ -132,19 +132,15 @@ impl GoalSeries {
 
     /// Pairs of nodes whose names differ only by `left` ↔ `right`, per level.
     pub(crate) fn symmetric_pairs(&self) -> Vec<(usize, usize, usize)> {
-        let mut out = Vec::new();
-        for (l, names) in self.names.iter().enumerate() {
-            for (i, a) in names.iter().enumerate() {
-                if !a.contains("left") {
-                    continue;
-                }
-                let partner = a.replace("left", "right");
-                if let Some(j) = names.iter().position(|b| *b == partner) {
-                    out.push((l, i, j));
-                }
-            }
-        }
-        out
+        self.names
+            .iter()
+            .enumerate()
+            .flat_map(|(l, names)| {
+                left_right_pairs(names)
+                    .into_iter()
+                    .map(move |(i, j)| (l, i, j))
+            })
+            .collect()
     }
 
     /// Finds `a:b` (node names of one level).
@@ -166,6 +162,21 @@ impl GoalSeries {
             all.join(", ")
         )))
     }
+}
+
+/// Indices of names that differ only by `left` ↔ `right` (left first).
+pub(crate) fn left_right_pairs(names: &[String]) -> Vec<(usize, usize)> {
+    let mut out = Vec::new();
+    for (i, a) in names.iter().enumerate() {
+        if !a.contains("left") {
+            continue;
+        }
+        let partner = a.replace("left", "right");
+        if let Some(j) = names.iter().position(|b| *b == partner) {
+            out.push((i, j));
+        }
+    }
+    out
 }
 
 /// Samples up to which t-SNE is exact (above: FIt-SNE's interpolation).

@@ -30,6 +30,8 @@ pub mod cluster;
 pub mod config;
 pub mod exit;
 pub mod external;
+#[cfg(feature = "mujoco")]
+pub mod gait;
 pub mod launch;
 pub mod logging;
 pub mod metrics;

@@ -129,9 +129,9 @@ enum Command {
         #[arg(long, default_value_t = 8)]
         frames: usize,
     },
-    /// Analyses: the goals of a trajectory (`fgrl eval RUN --trajectory FILE`),
-    /// how far workers can reach their goals, the step-size sensitivity of a
-    /// config.
+    /// Analyses: the goals and the gait of a trajectory (`fgrl eval RUN
+    /// --trajectory FILE`), how far workers can reach their goals, the
+    /// step-size sensitivity of a config.
     Analyse {
         #[command(subcommand)]
         what: Analysis,
@@ -238,6 +238,20 @@ enum Analysis {
         #[arg(long, default_value_t = 21)]
         actions: usize,
         /// Write the per-worker table as CSV here.
+        #[arg(long)]
+        csv: Option<PathBuf>,
+    },
+    /// Whether a MuJoCo agent's left and right limbs move together (a hop)
+    /// or in turn (a walk): their joint angles' correlation, lag and phase
+    /// over a trajectory (`fgrl eval RUN --trajectory FILE`).
+    #[cfg(feature = "mujoco")]
+    Gait {
+        /// Trajectory file.
+        trajectory: PathBuf,
+        /// Pairs NODE:NODE (default: every left/right pair).
+        #[arg(long, value_delimiter = ',')]
+        pairs: Vec<String>,
+        /// Write the per-pair table as CSV here.
         #[arg(long)]
         csv: Option<PathBuf>,
     },
@@ -522,6 +536,23 @@ fn analyse_cmd(what: Analysis) -> Result<()> {
             );
             print!("{}", r.markdown());
             write_table_csv(csv.as_deref(), &r.csv())
+        }
+        #[cfg(feature = "mujoco")]
+        Analysis::Gait {
+            trajectory,
+            pairs,
+            csv,
+        } => {
+            let g = fgrl_runtime::gait::analyse_gait(&trajectory, &pairs)?;
+            println!(
+                "{}: {} steps, return {:.1}, distance {:.2} m; joint angles of each left/right pair",
+                trajectory.display(),
+                g.steps,
+                g.episode_return,
+                g.distance
+            );
+            print!("{}", g.markdown());
+            write_table_csv(csv.as_deref(), &g.csv())
         }
         Analysis::Sigma {
             config,

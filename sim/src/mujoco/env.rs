@@ -452,7 +452,8 @@ impl ModularMujocoEnv {
             match limb.joint {
                 None => row[16..19].fill(0.0),
                 Some((adr, [lo, hi])) => {
-                    row[16] = ((qpos[adr].to_degrees() - lo) / (hi - lo)) as f32;
+                    row[super::JOINT_ANGLE_COL] =
+                        ((qpos[adr].to_degrees() - lo) / (hi - lo)) as f32;
                     row[17] = ((180.0 + lo) / 360.0) as f32;
                     row[18] = ((180.0 + hi) / 360.0) as f32;
                 }

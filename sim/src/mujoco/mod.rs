@@ -57,6 +57,8 @@ use serde::{Deserialize, Serialize};
 
 /// Per-limb state width (`EnvSpec::state_dim`).
 pub const LIMB_STATE_DIM: usize = 19;
+/// Column of the joint angle (normalised to its range) in a limb state row.
+pub const JOINT_ANGLE_COL: usize = 16;
 /// Observation row width: the limb state plus the graph distance.
 pub const OBS_DIM: usize = LIMB_STATE_DIM + 1;
 /// Default physics steps per environment step.
