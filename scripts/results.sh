@@ -40,6 +40,7 @@ declare -A dest=(
     [humanoid-vel]=results/mujoco/humanoid-vel
     [probe-goal-following]=results/mujoco/probe-goal-following
     [probe-humanoid-second-plateau]=results/mujoco/probe-humanoid-second-plateau
+    [probe-walker-symmetry]=results/mujoco/probe-walker-symmetry
 )
 names=("$@")
 [ ${#names[@]} -gt 0 ] || names=("${!dest[@]}")
