@@ -61,14 +61,7 @@ impl GoalSeries {
             path: path.display().to_string(),
             message,
         };
-        let text = std::fs::read_to_string(path).map_err(|e| bad(e.to_string()))?;
-        let mut lines = text.lines().filter(|l| !l.trim().is_empty());
-        let header: Value =
-            serde_json::from_str(lines.next().ok_or_else(|| bad("empty file".into()))?)
-                .map_err(|e| bad(format!("line 1: {e}")))?;
-        if header.get("format").and_then(Value::as_str) != Some(crate::trajectory::FORMAT) {
-            return Err(bad("line 1 is not a trajectory header; trajectories are written by `fgrl eval RUN --trajectory FILE`".into()));
-        }
+        let (header, steps) = crate::trajectory::read_file(path).map_err(bad)?;
         let levels = header
             .get("levels")
             .and_then(Value::as_array)
@@ -95,9 +88,7 @@ impl GoalSeries {
             .collect();
         let mut goals: Vec<Vec<Vec<Vec<f32>>>> =
             names.iter().map(|n| vec![Vec::new(); n.len()]).collect();
-        for (k, line) in lines.enumerate() {
-            let step: Value =
-                serde_json::from_str(line).map_err(|e| bad(format!("line {}: {e}", k + 2)))?;
+        for (k, step) in steps.iter().enumerate() {
             let g = step
                 .get("goals")
                 .and_then(Value::as_array)

@@ -15,7 +15,7 @@ use std::path::Path;
 
 use serde_json::Value;
 
-pub use fgrl_sim::mujoco::JOINT_ANGLE_COL;
+use fgrl_sim::mujoco::JOINT_ANGLE_COL;
 
 use crate::analyse::left_right_pairs;
 
@@ -129,13 +129,7 @@ pub fn analyse_gait(path: &Path, pairs: &[String]) -> Result<Gait, GaitError> {
         path: path.display().to_string(),
         message,
     };
-    let text = std::fs::read_to_string(path).map_err(|e| bad(e.to_string()))?;
-    let mut lines = text.lines().filter(|l| !l.trim().is_empty());
-    let header: Value = serde_json::from_str(lines.next().ok_or_else(|| bad("empty file".into()))?)
-        .map_err(|e| bad(format!("line 1: {e}")))?;
-    if header.get("format").and_then(Value::as_str) != Some(crate::trajectory::FORMAT) {
-        return Err(bad("line 1 is not a trajectory header; trajectories are written by `fgrl eval RUN --trajectory FILE`".into()));
-    }
+    let (header, step_lines) = crate::trajectory::read_file(path).map_err(bad)?;
     let names: Vec<String> = header
         .get("node_names")
         .and_then(Value::as_array)
@@ -154,10 +148,9 @@ pub fn analyse_gait(path: &Path, pairs: &[String]) -> Result<Gait, GaitError> {
     let root_x = |v: &Value| v.as_array().and_then(|a| a.first()).and_then(Value::as_f64);
     let x0 = header.get("initial_qpos").and_then(root_x);
     let mut angles: Vec<Vec<f64>> = vec![Vec::new(); names.len()];
-    let (mut episode_return, mut last_x, mut steps) = (0.0, None, 0);
-    for (k, line) in lines.enumerate() {
-        let step: Value =
-            serde_json::from_str(line).map_err(|e| bad(format!("line {}: {e}", k + 2)))?;
+    let steps = step_lines.len();
+    let (mut episode_return, mut last_x) = (0.0, None);
+    for (k, step) in step_lines.iter().enumerate() {
         let rows = step
             .get("state")
             .and_then(Value::as_array)
@@ -173,7 +166,6 @@ pub fn analyse_gait(path: &Path, pairs: &[String]) -> Result<Gait, GaitError> {
         }
         episode_return += step.get("reward").and_then(Value::as_f64).unwrap_or(0.0);
         last_x = step.get("qpos").and_then(root_x).or(last_x);
-        steps += 1;
     }
     let chosen: Vec<(usize, usize)> = if pairs.is_empty() {
         left_right_pairs(&names)

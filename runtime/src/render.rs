@@ -60,17 +60,7 @@ impl Trajectory {
             path: path.display().to_string(),
             message,
         };
-        let text = std::fs::read_to_string(path).map_err(|e| bad(e.to_string()))?;
-        let mut lines = text.lines().filter(|l| !l.trim().is_empty());
-        let header: Value =
-            serde_json::from_str(lines.next().ok_or_else(|| bad("empty file".into()))?)
-                .map_err(|e| bad(format!("line 1: {e}")))?;
-        if header.get("format").and_then(Value::as_str) != Some(crate::trajectory::FORMAT) {
-            return Err(bad(format!(
-                "line 1 is not a {} header; trajectories are written by `fgrl eval RUN --trajectory FILE`",
-                crate::trajectory::FORMAT
-            )));
-        }
+        let (header, steps) = crate::trajectory::read_file(path).map_err(bad)?;
         let floats =
             |v: &Value| -> Option<Vec<f64>> { v.as_array()?.iter().map(Value::as_f64).collect() };
         let first = header.get("initial_qpos").and_then(floats).ok_or_else(|| {
@@ -82,9 +72,7 @@ impl Trajectory {
             worker_goals: Vec::new(),
             rewards: Vec::new(),
         };
-        for (n, line) in lines.enumerate() {
-            let step: Value =
-                serde_json::from_str(line).map_err(|e| bad(format!("line {}: {e}", n + 2)))?;
+        for (n, step) in steps.iter().enumerate() {
             let q = step
                 .get("qpos")
                 .and_then(floats)

@@ -47,6 +47,26 @@ pub const FIELDS: [&str; 9] = [
     "truncated",
 ];
 
+/// Reads a trajectory file: its header and one JSON object per step. The
+/// error message names the line; the readers (`render`, `analyse goals`,
+/// `analyse gait`) wrap it with the file's path in their own error types.
+pub(crate) fn read_file(path: &Path) -> Result<(Value, Vec<Value>), String> {
+    let text = std::fs::read_to_string(path).map_err(|e| e.to_string())?;
+    let mut lines = text.lines().filter(|l| !l.trim().is_empty());
+    let header: Value = serde_json::from_str(lines.next().ok_or("empty file")?)
+        .map_err(|e| format!("line 1: {e}"))?;
+    if header.get("format").and_then(Value::as_str) != Some(FORMAT) {
+        return Err(format!(
+            "line 1 is not a trajectory header (format {FORMAT:?}); trajectories are written by `fgrl eval RUN --trajectory FILE`"
+        ));
+    }
+    let steps = lines
+        .enumerate()
+        .map(|(k, line)| serde_json::from_str(line).map_err(|e| format!("line {}: {e}", k + 2)))
+        .collect::<Result<_, _>>()?;
+    Ok((header, steps))
+}
+
 /// Errors of writing a trajectory.
 #[derive(Debug, thiserror::Error)]
 pub enum TrajectoryError {
