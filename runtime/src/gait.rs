@@ -130,15 +130,7 @@ pub fn analyse_gait(path: &Path, pairs: &[String]) -> Result<Gait, GaitError> {
         message,
     };
     let (header, step_lines) = crate::trajectory::read_file(path).map_err(bad)?;
-    let names: Vec<String> = header
-        .get("node_names")
-        .and_then(Value::as_array)
-        .map(|a| {
-            a.iter()
-                .filter_map(|v| v.as_str().map(str::to_string))
-                .collect()
-        })
-        .unwrap_or_default();
+    let names = crate::trajectory::node_names(&header);
     let state_dim = header.get("state_dim").and_then(Value::as_u64).unwrap_or(0) as usize;
     if state_dim <= JOINT_ANGLE_COL {
         return Err(bad(format!(

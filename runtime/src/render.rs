@@ -122,15 +122,7 @@ impl Trajectory {
 
     /// Worker (node) names from the header.
     pub fn node_names(&self) -> Vec<String> {
-        self.header
-            .get("node_names")
-            .and_then(Value::as_array)
-            .map(|a| {
-                a.iter()
-                    .filter_map(|v| v.as_str().map(str::to_string))
-                    .collect()
-            })
-            .unwrap_or_default()
+        crate::trajectory::node_names(&self.header)
     }
 }
 

@@ -67,6 +67,19 @@ pub(crate) fn read_file(path: &Path) -> Result<(Value, Vec<Value>), String> {
     Ok((header, steps))
 }
 
+/// The graph's node names a trajectory's header lists (`node_names`).
+pub(crate) fn node_names(header: &Value) -> Vec<String> {
+    header
+        .get("node_names")
+        .and_then(Value::as_array)
+        .map(|a| {
+            a.iter()
+                .filter_map(|v| v.as_str().map(str::to_string))
+                .collect()
+        })
+        .unwrap_or_default()
+}
+
 /// Errors of writing a trajectory.
 #[derive(Debug, thiserror::Error)]
 pub enum TrajectoryError {
