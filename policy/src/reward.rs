@@ -3,7 +3,9 @@
 //!
 //! Level `l` below the top earns, per step, `scale * r_int_l + r_ext` (or
 //! `scale * r_int_l` alone under reward hiding); the top level earns `r_ext`
-//! alone (flat models have only that level).
+//! alone (flat models have only that level). Off the paper, a middle level
+//! can also be paid for how well its own goals were followed
+//! ([`RewardConfig::subordinate_intrinsic`]).
 
 use serde::{Deserialize, Serialize};
 
@@ -54,6 +56,19 @@ pub struct RewardConfig {
     /// reward alone; the paper names it as the alternative, section 3).
     #[serde(default = "yes")]
     pub extrinsic_below_top: bool,
+    /// Off the paper (0, the default, is the paper): each level strictly
+    /// between the workers and the top also earns this factor times the
+    /// intrinsic reward of the level below it, which measures how well the
+    /// goals it sent were followed. A supervisor is then paid for goals its
+    /// children can reach, not only for goals that happen to help the
+    /// extrinsic return. The top level is left out so that its return stays
+    /// the task's return (the number every report reads).
+    #[serde(default, skip_serializing_if = "is_zero")]
+    pub subordinate_intrinsic: f32,
+}
+
+fn is_zero(x: &f32) -> bool {
+    *x == 0.0
 }
 
 fn yes() -> bool {
@@ -93,6 +108,9 @@ impl LevelReturns {
             };
             if l < top && use_int {
                 r += (config.scale * r_int[l]) as f64;
+                if l > 0 {
+                    r += (config.subordinate_intrinsic * r_int[l - 1]) as f64;
+                }
             }
             *ret += r;
         }
@@ -117,6 +135,7 @@ mod tests {
             scale: 2.0,
             zero_on_terminal: true,
             extrinsic_below_top,
+            subordinate_intrinsic: 0.0,
         }
     }
 
@@ -141,8 +160,26 @@ mod tests {
     }
 
     #[test]
+    fn a_middle_level_can_be_paid_for_the_goals_its_children_followed() {
+        let mut c = config(true);
+        c.subordinate_intrinsic = 0.5;
+        let mut r = LevelReturns::new(4);
+        r.add_step(&c, 10.0, &[1.5, 0.5, 0.25], false);
+        // Workers as in the paper; levels 1 and 2 add half the intrinsic
+        // reward of the level below; the top earns the extrinsic reward.
+        assert_eq!(r.returns, vec![13.0, 11.75, 10.75, 10.0]);
+        // No intrinsic reward of any kind on the terminal step.
+        r.add_step(&c, 1.0, &[1.5, 0.5, 0.25], true);
+        assert_eq!(r.returns, vec![14.0, 12.75, 11.75, 11.0]);
+    }
+
+    #[test]
     fn an_old_reward_table_parses_with_the_extrinsic_reward_below_the_top() {
         let c: RewardConfig = toml::from_str("kind = \"cosine\"").unwrap();
         assert!(c.extrinsic_below_top && c.intrinsic && c.scale == 1.0);
+        assert_eq!(c.subordinate_intrinsic, 0.0);
+        // The paper's default is not written out, so the run folders of
+        // cells run before the key existed compare equal.
+        assert!(!toml::to_string(&c).unwrap().contains("subordinate"));
     }
 }

@@ -117,8 +117,9 @@ impl RunData {
     /// Mean intrinsic reward per step of level `l` (below the top) in each
     /// generation's evaluation, before `reward.scale`: the level's return
     /// less the top level's (their difference is the scaled intrinsic sum;
-    /// under reward hiding the level's return is that sum alone) over the
-    /// evaluation's mean episode length. Empty when the run has no such
+    /// under reward hiding the level's return is that sum alone) and less
+    /// what `reward.subordinate_intrinsic` paid it for the level below, over
+    /// the evaluation's mean episode length. Empty when the run has no such
     /// level or no intrinsic reward.
     pub(crate) fn intrinsic_per_step(&self, l: usize) -> Vec<f64> {
         let levels = self.metrics.levels();
@@ -127,19 +128,27 @@ impl RunData {
             return Vec::new();
         }
         let episodes = self.config.run.eval_episodes.max(1) as f64;
-        let mine = self.column(&format!("eval_return_l{l}"));
+        let returns: Vec<Vec<f64>> = (0..=l)
+            .map(|k| self.column(&format!("eval_return_l{k}")))
+            .collect();
         let top = self.top_return();
         let steps = self.column("env_steps");
         let train = self.column("train_env_steps");
-        (0..mine.len())
+        (0..returns[l].len())
             .map(|g| {
                 let length = (steps[g] - train[g]) / episodes;
-                let extrinsic = if rw.extrinsic_below_top { top[g] } else { 0.0 };
-                if length > 0.0 {
-                    (mine[g] - extrinsic) / rw.scale as f64 / length
-                } else {
-                    f64::NAN
+                if length <= 0.0 {
+                    return f64::NAN;
                 }
+                let extrinsic = if rw.extrinsic_below_top { top[g] } else { 0.0 };
+                // Unscaled intrinsic sums, level by level from the workers up:
+                // level k's return is extrinsic + scale·I_k + w·I_(k-1).
+                let mut below = 0.0;
+                for r in &returns {
+                    let paid_for_below = rw.subordinate_intrinsic as f64 * below;
+                    below = (r[g] - extrinsic - paid_for_below) / rw.scale as f64;
+                }
+                below / length
             })
             .collect()
     }
@@ -480,24 +489,29 @@ mod tests {
     /// A two-level run whose one evaluation episode (of 10 steps) returned
     /// `workers` to the workers and 5 to the top.
     fn run(extrinsic_below_top: bool, workers: f64) -> RunData {
-        let config = RunConfig::load(
-            &Path::new(env!("CARGO_MANIFEST_DIR")).join("../configs/clustering/fgnn.toml"),
-            &[
-                "run.eval_episodes=1".into(),
-                "reward.scale=0.5".into(),
-                format!("reward.extrinsic_below_top={extrinsic_below_top}"),
-            ],
-        )
-        .unwrap();
         let csv = format!(
             "generation,env_steps,train_env_steps,eval_return_l0,eval_return_l1\n0,110,100,{workers},5\n"
         );
+        run_with(
+            &[format!("reward.extrinsic_below_top={extrinsic_below_top}")],
+            &csv,
+        )
+    }
+
+    fn run_with(set: &[String], csv: &str) -> RunData {
+        let mut set = set.to_vec();
+        set.extend(["run.eval_episodes=1".into(), "reward.scale=0.5".into()]);
+        let config = RunConfig::load(
+            &Path::new(env!("CARGO_MANIFEST_DIR")).join("../configs/clustering/fgnn.toml"),
+            &set,
+        )
+        .unwrap();
         RunData {
             name: "r".into(),
             group: "r".into(),
             seed: 1,
             config,
-            metrics: MetricsTable::parse(&csv, "metrics.csv").unwrap(),
+            metrics: MetricsTable::parse(csv, "metrics.csv").unwrap(),
             status: None,
             dir: PathBuf::new(),
             cell: None,
@@ -515,5 +529,19 @@ mod tests {
     fn under_reward_hiding_the_intrinsic_reward_is_the_whole_return() {
         // 6 / 0.5 over 10 steps.
         assert_eq!(run(false, 6.0).intrinsic_per_step(0), vec![1.2]);
+    }
+
+    #[test]
+    fn a_middle_level_is_read_without_what_it_was_paid_for_the_level_below() {
+        // Three levels, 10 steps, scale 0.5, w 2: the workers' intrinsic sum
+        // is (6 - 5) / 0.5 = 2; level 1 returned 5 + 0.5·I_1 + 2·2 = 10,
+        // so I_1 = 2, 0.2 a step.
+        let csv = "generation,env_steps,train_env_steps,eval_return_l0,eval_return_l1,eval_return_l2\n0,110,100,6,10,5\n";
+        let r = run_with(&["reward.subordinate_intrinsic=2".into()], csv);
+        assert_eq!(r.intrinsic_per_step(0), vec![0.2]);
+        assert_eq!(r.intrinsic_per_step(1), vec![0.2]);
+        // Read as the paper's reward, level 1 would seem to follow 5x better.
+        let paper = run_with(&[], csv);
+        assert_eq!(paper.intrinsic_per_step(1), vec![1.0]);
     }
 }

@@ -553,6 +553,7 @@ mod tests {
             scale: 1.0,
             zero_on_terminal: true,
             extrinsic_below_top: true,
+            subordinate_intrinsic: 0.0,
         };
         let counts = policy.param_counts();
         let mut s = Scheduler::new(
