@@ -41,6 +41,7 @@ declare -A dest=(
     [probe-goal-following]=results/mujoco/probe-goal-following
     [probe-humanoid-second-plateau]=results/mujoco/probe-humanoid-second-plateau
     [probe-walker-symmetry]=results/mujoco/probe-walker-symmetry
+    [probe-walker-subordinate]=results/mujoco/probe-walker-subordinate
 )
 names=("$@")
 [ ${#names[@]} -gt 0 ] || names=("${!dest[@]}")
