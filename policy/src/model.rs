@@ -98,6 +98,13 @@ pub struct ModelConfig {
     /// Default: the node-state size for softmax goals, the representation size for tanh goals.
     #[serde(default)]
     pub upper_goal_dim: Option<usize>,
+    /// Off the paper: the limb-state columns a worker's goal is over (its
+    /// size is their number, and the cosine intrinsic reward compares it with
+    /// the change of those columns only). Default: all of the node state,
+    /// as the paper. E.g. `[7]`, a planar limb's angular velocity about y,
+    /// the value its torque moves most.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub worker_goal_columns: Option<Vec<usize>>,
     /// Goal periods of levels 1.. (how many steps a level's goals are held); overrides the hierarchy file.
     #[serde(default)]
     pub goal_periods: Option<Vec<usize>>,
@@ -256,6 +263,8 @@ pub struct Policy {
     adjacency: Vec<Adjacency>,
     /// Goal size received by each level below the top.
     goal_dims: Vec<usize>,
+    /// The node-state columns a worker's goal is over (`goal_dims[0]` of them).
+    worker_goal_columns: Vec<usize>,
     num_nodes: usize,
     obs_dim: usize,
     state_dim: usize,
@@ -340,8 +349,45 @@ impl Policy {
                 GoalActivation::Softmax => env.state_dim,
                 GoalActivation::Tanh => config.representation,
             });
+        let worker_goal_columns = match &config.worker_goal_columns {
+            None => (0..env.state_dim).collect(),
+            Some(cols) => {
+                let field = "worker_goal_columns";
+                if config.goal_activation == GoalActivation::Softmax {
+                    return Err(config_err(
+                        field,
+                        "needs tanh goals (softmax goals are labels over the whole state)".into(),
+                    ));
+                }
+                if cols.is_empty() {
+                    return Err(config_err(field, "lists no column".into()));
+                }
+                if let Some(&c) = cols.iter().find(|&&c| c >= env.state_dim) {
+                    return Err(config_err(
+                        field,
+                        format!(
+                            "column {c} is outside the node state (0..{})",
+                            env.state_dim
+                        ),
+                    ));
+                }
+                if cols.windows(2).any(|w| w[0] >= w[1]) {
+                    return Err(config_err(
+                        field,
+                        format!("{cols:?}: list the columns in increasing order, each once"),
+                    ));
+                }
+                cols.clone()
+            }
+        };
         let goal_dims: Vec<usize> = (0..top)
-            .map(|l| if l == 0 { env.state_dim } else { upper })
+            .map(|l| {
+                if l == 0 {
+                    worker_goal_columns.len()
+                } else {
+                    upper
+                }
+            })
             .collect();
         let layout = layout_for(config, env, levels, rounds, &goal_dims);
         let adjacency = hierarchy
@@ -355,12 +401,19 @@ impl Policy {
             layout,
             adjacency,
             goal_dims,
+            worker_goal_columns,
             num_nodes: n,
             obs_dim: env.obs_dim,
             state_dim: env.state_dim,
             action_space: env.action_space,
             rounds,
         })
+    }
+
+    /// The node-state columns a worker's goal is over (all of them unless
+    /// `model.worker_goal_columns` says otherwise).
+    pub fn worker_goal_columns(&self) -> &[usize] {
+        &self.worker_goal_columns
     }
 
     /// The model configuration.
@@ -899,7 +952,7 @@ impl Policy {
                     let s1 = &next_obs[i * self.obs_dim..i * self.obs_dim + sd];
                     let s0 = &st.prev_state[i * sd..(i + 1) * sd];
                     let g = &st.goals[0][i * gd..(i + 1) * gd];
-                    if let Some(cos) = change_alignment(g, s0, s1) {
+                    if let Some(cos) = change_alignment(g, s0, s1, &self.worker_goal_columns) {
                         sum += 1.0 + cos;
                     }
                 }
@@ -1090,6 +1143,7 @@ mod tests {
             goal_aggregation: Aggregation::Sum,
             goal_activation: GoalActivation::Softmax,
             upper_goal_dim: None,
+            worker_goal_columns: None,
             goal_periods: None,
             message_aggregation: Aggregation::Sum,
         };

@@ -20,13 +20,14 @@ pub enum IntrinsicKind {
     Cosine,
 }
 
-/// `cos(g, s1 − s0)` over the values all three slices have: a MuJoCo
-/// worker's intrinsic reward less 1 ([`IntrinsicKind::Cosine`]). `None`
-/// when the goal or the change is zero: the reward then pays nothing.
-pub fn change_alignment(g: &[f32], s0: &[f32], s1: &[f32]) -> Option<f32> {
+/// `cos(g, s1[c] − s0[c])` over the state columns `c` of `columns` (one per
+/// goal value): a MuJoCo worker's intrinsic reward less 1
+/// ([`IntrinsicKind::Cosine`]). `None` when the goal or the change is zero:
+/// the reward then pays nothing.
+pub fn change_alignment(g: &[f32], s0: &[f32], s1: &[f32], columns: &[usize]) -> Option<f32> {
     let (mut gg, mut dd, mut gd) = (0.0f32, 0.0f32, 0.0f32);
-    for ((&g, &a), &b) in g.iter().zip(s0).zip(s1) {
-        let d = b - a;
+    for (&g, &c) in g.iter().zip(columns) {
+        let d = s1[c] - s0[c];
         gg += g * g;
         dd += d * d;
         gd += g * d;

@@ -90,6 +90,7 @@ fn config(kind: ModelKind) -> ModelConfig {
         goal_aggregation: Aggregation::Sum,
         goal_activation: GoalActivation::Softmax,
         upper_goal_dim: None,
+        worker_goal_columns: None,
         message_aggregation: Aggregation::Sum,
         goal_periods: Some(vec![5, 10]),
     }
@@ -357,5 +358,85 @@ fn act_after_intrinsic_equals_act_alone() {
             policy.intrinsic(&refs, IntrinsicKind::Cosine, &seen, &mut with, &mut r_int);
             obs = next;
         }
+    }
+}
+
+/// With `worker_goal_columns`, a worker's goal has one value per listed
+/// column and its intrinsic reward compares the goal with the change of
+/// those columns only: here one column, so 1 + cos is 2 where the goal's
+/// sign is the change's, 0 where it is not, whatever the other columns did.
+#[test]
+fn worker_goals_over_chosen_columns_compare_those_columns_only() {
+    let spec = walker_spec();
+    let mut cfg = config(ModelKind::Fgnn);
+    cfg.goal_activation = GoalActivation::Tanh;
+    cfg.goal_periods = None;
+    let full = Policy::new(&cfg, &spec, Some(walker_hierarchy(&spec))).unwrap();
+    cfg.worker_goal_columns = Some(vec![7]);
+    let policy = Policy::new(&cfg, &spec, Some(walker_hierarchy(&spec))).unwrap();
+    assert_eq!(policy.worker_goal_columns(), &[7]);
+    // psi of level 1 emits 1 value a worker instead of 19: 18 × (30 + 1) fewer.
+    assert_eq!(full.param_counts()[1] - policy.param_counts()[1], 18 * 31);
+    let params = random_params(&policy.param_counts(), 3);
+    let refs: Vec<&[f32]> = params.iter().map(|p| p.as_slice()).collect();
+    let mut st = policy.new_state();
+    let obs: Vec<f32> = (0..spec.obs_len())
+        .map(|i| (i as f32 * 0.37).sin())
+        .collect();
+    let mut act = vec![0.0; spec.action_len()];
+    policy.act(&refs, &obs, &mut st, &mut act);
+    let goals = st.goals(0).to_vec();
+    assert_eq!(goals.len(), spec.num_nodes());
+    // Every other column moves at random; column 7 moves by +1 for
+    // the first three nodes and by -1 for the rest.
+    let mut next = obs.clone();
+    for (i, v) in next.iter_mut().enumerate() {
+        let (node, col) = (i / spec.obs_dim, i % spec.obs_dim);
+        *v += if col == 7 {
+            if node < 3 {
+                1.0
+            } else {
+                -1.0
+            }
+        } else {
+            ((i * 7919) % 13) as f32 - 6.0
+        };
+    }
+    let expected: f32 = (0..spec.num_nodes())
+        .map(|i| {
+            let change = if i < 3 { 1.0 } else { -1.0 };
+            if goals[i] == 0.0 {
+                0.0
+            } else if goals[i] * change > 0.0 {
+                2.0
+            } else {
+                0.0
+            }
+        })
+        .sum::<f32>()
+        / spec.num_nodes() as f32;
+    let mut r_int = vec![0.0; 2];
+    policy.intrinsic(&refs, IntrinsicKind::Cosine, &next, &mut st, &mut r_int);
+    assert!(
+        (r_int[0] - expected).abs() < 1e-6,
+        "{} vs {expected}",
+        r_int[0]
+    );
+    // The goals' signs are not all one: the test sees both cases.
+    assert!(goals.iter().any(|&g| g > 0.0) && goals.iter().any(|&g| g < 0.0));
+
+    for (cols, says) in [
+        (vec![19], "column 19 is outside the node state (0..19)"),
+        (vec![7, 3], "increasing order"),
+        (vec![], "lists no column"),
+    ] {
+        cfg.worker_goal_columns = Some(cols);
+        let err = Policy::new(&cfg, &spec, Some(walker_hierarchy(&spec)))
+            .unwrap_err()
+            .to_string();
+        assert!(
+            err.contains("model.worker_goal_columns") && err.contains(says),
+            "{err}"
+        );
     }
 }

@@ -244,6 +244,7 @@ pub fn reach_episode(
     let (mut replay_error, mut intrinsic_sum) = (0.0f64, 0.0f64);
     let mut steps = 0usize;
     let row = |o: &[f32], i: usize| -> Vec<f32> { o[i * obs_dim..i * obs_dim + sd].to_vec() };
+    let cols = policy.worker_goal_columns();
     loop {
         cursor.act(policy, params, &obs, &mut act);
         let goals = cursor.state().goals(0);
@@ -261,8 +262,8 @@ pub fn reach_episode(
             let g = &goals[i * gd..(i + 1) * gd];
             let s0 = row(&obs, i);
             let d_own = difference(s_own, &s0);
-            let c_own = cosine(g, &s0, s_own);
-            let c_real = cosine(g, &s0, &row(&next, i));
+            let c_own = cosine(g, &s0, s_own, cols);
+            let c_real = cosine(g, &s0, &row(&next, i), cols);
             replay_error = replay_error.max((c_own - c_real).abs());
             let (mut best, mut worst) = (c_own, c_own);
             let (mut swing, mut aligned) = (0.0, 0.0);
@@ -274,7 +275,7 @@ pub fn reach_episode(
                     trial[i] = a;
                     step_from(&trial, &mut branch_obs);
                     let s1 = row(&branch_obs, i);
-                    let c = cosine(g, &s0, &s1);
+                    let c = cosine(g, &s0, &s1, cols);
                     best = best.max(c);
                     worst = worst.min(c);
                     if j == 0 {
@@ -285,7 +286,7 @@ pub fn reach_episode(
                 }
                 // Δs(+1) − Δs(−1) is s(+1) − s(−1).
                 swing = norm(&difference(&ends.1, &ends.0));
-                aligned = cosine(g, &ends.0, &ends.1).abs();
+                aligned = cosine(g, &ends.0, &ends.1, cols).abs();
                 let total: f64 = d_own.iter().map(|x| x * x).sum();
                 if total > 0.0 {
                     for (share, (_, cols)) in group.iter_mut().zip(COLUMN_GROUPS.iter()) {
@@ -362,9 +363,10 @@ fn difference(after: &[f32], before: &[f32]) -> Vec<f64> {
         .collect()
 }
 
-/// The cosine the intrinsic reward uses ([`change_alignment`]); −1 when the
-/// goal or the change is zero (the reward then pays the node nothing, as
-/// `1 + cos` with cos = −1).
-fn cosine(g: &[f32], s0: &[f32], s1: &[f32]) -> f64 {
-    change_alignment(g, s0, s1).map_or(-1.0, f64::from)
+/// The cosine the intrinsic reward uses ([`change_alignment`], over the
+/// state columns the workers' goals are over); −1 when the goal or the
+/// change is zero (the reward then pays the node nothing, as `1 + cos` with
+/// cos = −1).
+fn cosine(g: &[f32], s0: &[f32], s1: &[f32], columns: &[usize]) -> f64 {
+    change_alignment(g, s0, s1, columns).map_or(-1.0, f64::from)
 }

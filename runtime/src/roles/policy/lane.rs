@@ -532,6 +532,7 @@ mod tests {
             goal_aggregation: Aggregation::Sum,
             goal_activation: GoalActivation::Softmax,
             upper_goal_dim: None,
+            worker_goal_columns: None,
             goal_periods: None,
             message_aggregation: Aggregation::Sum,
         };
