@@ -159,6 +159,30 @@ fn an_interrupted_sweep_resumes_to_the_figures_of_uninterrupted_runs() {
         );
     }
 
+    // A run with nothing left to run rewrites the index with the cells'
+    // times as they were (from their metrics), not zeros.
+    let seconds: Vec<f64> = index(&out).cells.iter().map(|c| c.seconds).collect();
+    assert!(seconds.iter().all(|&s| s > 0.0), "{seconds:?}");
+    let st = fgrl()
+        .arg("sweep")
+        .arg(&file)
+        .arg("--out")
+        .arg(&out)
+        .arg("--quiet")
+        .stderr(Stdio::null())
+        .status()
+        .unwrap();
+    assert!(st.success());
+    let again: Vec<f64> = index(&out).cells.iter().map(|c| c.seconds).collect();
+    // (The metrics hold each generation's time to the microsecond.)
+    assert!(
+        again
+            .iter()
+            .zip(&seconds)
+            .all(|(a, b)| (a - b).abs() <= 1e-3 * b),
+        "a finished sweep's index lost its times: {again:?} against {seconds:?}"
+    );
+
     // A changed sweep file is refused, naming the cell and the key.
     let file = sweep_file(tmp.path(), "0.1");
     let o = fgrl()

@@ -330,7 +330,7 @@ impl SweepPlan {
                 status,
                 generations_done,
                 env_steps_done,
-                seconds: 0.0,
+                seconds: run_seconds(&cell_dir).unwrap_or(0.0),
                 error: None,
             });
             resolved.push((cell, cfg));
@@ -591,13 +591,6 @@ pub fn run(
             .collect(),
         last_write: Instant::now(),
     });
-    // Seconds already spent by the cells (for their pace).
-    {
-        let mut t = tracker.lock().expect("tracker lock");
-        for c in t.index.cells.iter_mut() {
-            c.seconds = run_seconds(&plan.dir.join(&c.dir)).unwrap_or(0.0);
-        }
-    }
     let mut order: Vec<usize> = (0..plan.index.cells.len())
         .filter(|&i| plan.index.cells[i].status != CellStatus::Finished)
         .filter(|&i| cell_selected(&plan.index.cells[i].name, only))
