@@ -51,6 +51,19 @@ set = {{ model.kind = "fgnn", run.generations = 150 }}
     path
 }
 
+/// Runs `fgrl sweep FILE --out OUT --quiet` to its end.
+fn sweep_quietly(file: &Path, out: &Path) -> std::process::ExitStatus {
+    fgrl()
+        .arg("sweep")
+        .arg(file)
+        .arg("--out")
+        .arg(out)
+        .arg("--quiet")
+        .stderr(Stdio::null())
+        .status()
+        .unwrap()
+}
+
 fn index(dir: &Path) -> SweepIndex {
     SweepIndex::load(dir).unwrap()
 }
@@ -108,16 +121,7 @@ fn an_interrupted_sweep_resumes_to_the_figures_of_uninterrupted_runs() {
     let before = [mtime("ds-s1"), mtime("gnn-s1")];
 
     // Run again: the finished cells are not touched, the long one resumes.
-    let st = fgrl()
-        .arg("sweep")
-        .arg(&file)
-        .arg("--out")
-        .arg(&out)
-        .arg("--quiet")
-        .stderr(Stdio::null())
-        .status()
-        .unwrap();
-    assert!(st.success());
+    assert!(sweep_quietly(&file, &out).success());
     assert_eq!(
         before,
         [mtime("ds-s1"), mtime("gnn-s1")],
@@ -163,16 +167,7 @@ fn an_interrupted_sweep_resumes_to_the_figures_of_uninterrupted_runs() {
     // times as they were (from their metrics), not zeros.
     let seconds: Vec<f64> = index(&out).cells.iter().map(|c| c.seconds).collect();
     assert!(seconds.iter().all(|&s| s > 0.0), "{seconds:?}");
-    let st = fgrl()
-        .arg("sweep")
-        .arg(&file)
-        .arg("--out")
-        .arg(&out)
-        .arg("--quiet")
-        .stderr(Stdio::null())
-        .status()
-        .unwrap();
-    assert!(st.success());
+    assert!(sweep_quietly(&file, &out).success());
     let again: Vec<f64> = index(&out).cells.iter().map(|c| c.seconds).collect();
     // (The metrics hold each generation's time to the microsecond.)
     assert!(
