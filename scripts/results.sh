@@ -42,6 +42,7 @@ declare -A dest=(
     [probe-humanoid-second-plateau]=results/mujoco/probe-humanoid-second-plateau
     [probe-walker-symmetry]=results/mujoco/probe-walker-symmetry
     [probe-walker-subordinate]=results/mujoco/probe-walker-subordinate
+    [probe-walker-goal-columns]=results/mujoco/probe-walker-goal-columns
 )
 names=("$@")
 [ ${#names[@]} -gt 0 ] || names=("${!dest[@]}")
