@@ -60,10 +60,12 @@ pub struct RewardConfig {
     /// Off the paper (0, the default, is the paper): each level strictly
     /// between the workers and the top also earns this factor times the
     /// intrinsic reward of the level below it, which measures how well the
-    /// goals it sent were followed. A supervisor is then paid for goals its
-    /// children can reach, not only for goals that happen to help the
-    /// extrinsic return. The top level is left out so that its return stays
-    /// the task's return (the number every report reads).
+    /// goals it sent were followed: a supervisor is then paid for goals its
+    /// children follow, not only for goals that help the extrinsic return
+    /// (on Walker it did not make the goals followable:
+    /// `results/mujoco/probe-walker-subordinate/`). The top level is left
+    /// out so that its return stays the task's return (the number every
+    /// report reads).
     #[serde(default, skip_serializing_if = "is_zero")]
     pub subordinate_intrinsic: f32,
 }
