@@ -43,6 +43,7 @@ declare -A dest=(
     [probe-walker-symmetry]=results/mujoco/probe-walker-symmetry
     [probe-walker-subordinate]=results/mujoco/probe-walker-subordinate
     [probe-walker-goal-columns]=results/mujoco/probe-walker-goal-columns
+    [probe-cheetah-goal-columns]=results/mujoco/probe-cheetah-goal-columns
 )
 names=("$@")
 [ ${#names[@]} -gt 0 ] || names=("${!dest[@]}")
