@@ -75,16 +75,7 @@ impl GoalSeries {
         }
         let names: Vec<Vec<String>> = levels[..below_top]
             .iter()
-            .map(|l| {
-                l.get("nodes")
-                    .and_then(Value::as_array)
-                    .map(|a| {
-                        a.iter()
-                            .filter_map(|v| v.as_str().map(str::to_string))
-                            .collect()
-                    })
-                    .unwrap_or_default()
-            })
+            .map(|l| crate::trajectory::strings(l, "nodes"))
             .collect();
         let mut goals: Vec<Vec<Vec<Vec<f32>>>> =
             names.iter().map(|n| vec![Vec::new(); n.len()]).collect();

@@ -69,8 +69,13 @@ pub(crate) fn read_file(path: &Path) -> Result<(Value, Vec<Value>), String> {
 
 /// The graph's node names a trajectory's header lists (`node_names`).
 pub(crate) fn node_names(header: &Value) -> Vec<String> {
-    header
-        .get("node_names")
+    strings(header, "node_names")
+}
+
+/// The strings of the array `object[key]` (empty when there is none).
+pub(crate) fn strings(object: &Value, key: &str) -> Vec<String> {
+    object
+        .get(key)
         .and_then(Value::as_array)
         .map(|a| {
             a.iter()
