@@ -483,6 +483,29 @@ pub fn median(values: &[f64]) -> f64 {
 }
 
 #[cfg(test)]
+impl RunData {
+    /// A run of the clustering FGNN config with `set` overrides and the
+    /// metrics `csv`, for the report's unit tests.
+    pub(crate) fn fixture(set: &[String], csv: &str) -> RunData {
+        let config = RunConfig::load(
+            &Path::new(env!("CARGO_MANIFEST_DIR")).join("../configs/clustering/fgnn.toml"),
+            set,
+        )
+        .unwrap();
+        RunData {
+            name: "r".into(),
+            group: "r".into(),
+            seed: 1,
+            config,
+            metrics: MetricsTable::parse(csv, "metrics.csv").unwrap(),
+            status: None,
+            dir: PathBuf::new(),
+            cell: None,
+        }
+    }
+}
+
+#[cfg(test)]
 mod tests {
     use super::*;
 
@@ -501,21 +524,7 @@ mod tests {
     fn run_with(set: &[String], csv: &str) -> RunData {
         let mut set = set.to_vec();
         set.extend(["run.eval_episodes=1".into(), "reward.scale=0.5".into()]);
-        let config = RunConfig::load(
-            &Path::new(env!("CARGO_MANIFEST_DIR")).join("../configs/clustering/fgnn.toml"),
-            &set,
-        )
-        .unwrap();
-        RunData {
-            name: "r".into(),
-            group: "r".into(),
-            seed: 1,
-            config,
-            metrics: MetricsTable::parse(csv, "metrics.csv").unwrap(),
-            status: None,
-            dir: PathBuf::new(),
-            cell: None,
-        }
+        RunData::fixture(&set, csv)
     }
 
     #[test]

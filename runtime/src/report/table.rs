@@ -10,6 +10,10 @@ use super::data::{band_by_generation, median, running_mean, Group, RunData, Task
 /// evaluation of the means is a handful of episodes, too noisy alone.
 pub(crate) const FINAL_WINDOW: usize = 10;
 
+/// Bins of environment steps over the longest run in which the seed-mean
+/// curve averages each run's evaluations (1M steps at the paper's 2·10⁷).
+pub(crate) const CURVE_BINS: usize = 20;
+
 /// The paper's `tab:clustering`, typed from its source (see results/paper/).
 const PAPER_CLUSTERING: &str = include_str!("../../../results/paper/clustering.csv");
 /// The paper's MuJoCo normalisers (maximum returns obtained).
@@ -111,12 +115,60 @@ pub(crate) struct LocomotionRow {
     pub best_median: f64,
     /// The best evaluation return of any seed.
     pub best_max: f64,
+    /// The highest point of the seed-mean curve ([`seed_mean_curve_max`]):
+    /// how the paper's figures, means over seeds, are read.
+    pub seed_mean_max: f64,
     /// The paper's maximum return for the agent.
     pub paper_max: Option<f64>,
     /// Median environment steps per seed.
     pub env_steps: f64,
     /// Machine hours of all seeds.
     pub machine_hours: f64,
+}
+
+/// The maximum of a group's curve read as the paper draws its curves, means
+/// over seeds: each run's evaluation returns are averaged within each of
+/// [`CURVE_BINS`] equal bins of environment steps up to the longest run's
+/// end, the bins that every run has an evaluation in are averaged over the
+/// runs, and the highest of those means is returned (NaN when no bin has
+/// every run). A single lucky evaluation moves it by a bin's share only.
+pub(crate) fn seed_mean_curve_max(runs: &[RunData]) -> f64 {
+    let curves: Vec<(Vec<f64>, Vec<f64>)> = runs
+        .iter()
+        .map(|r| (r.column("total_env_steps"), r.top_return()))
+        .collect();
+    let end = curves
+        .iter()
+        .filter_map(|(s, _)| s.last().copied())
+        .fold(0.0, f64::max);
+    if runs.is_empty() || end <= 0.0 {
+        return f64::NAN;
+    }
+    let width = end / CURVE_BINS as f64;
+    let mut sums = [0.0; CURVE_BINS];
+    let mut complete = [true; CURVE_BINS];
+    for (steps, ys) in &curves {
+        let mut bins = [(0.0, 0usize); CURVE_BINS];
+        for (&s, &y) in steps.iter().zip(ys) {
+            if y.is_finite() {
+                let b = ((s / width) as usize).min(CURVE_BINS - 1);
+                bins[b].0 += y;
+                bins[b].1 += 1;
+            }
+        }
+        for (b, &(sum, n)) in bins.iter().enumerate() {
+            if n == 0 {
+                complete[b] = false;
+            } else {
+                sums[b] += sum / n as f64;
+            }
+        }
+    }
+    sums.iter()
+        .zip(&complete)
+        .filter(|(_, &c)| c)
+        .map(|(s, _)| s / runs.len() as f64)
+        .fold(f64::NAN, f64::max)
 }
 
 fn common(group: &Group) -> (usize, f64, f64) {
@@ -228,6 +280,7 @@ pub(crate) fn locomotion_row(group: &Group) -> Option<LocomotionRow> {
         final_max: max(&last),
         best_median: median(&best),
         best_max: max(&best),
+        seed_mean_max: seed_mean_curve_max(&group.runs),
         env_steps,
         machine_hours,
     })
@@ -313,8 +366,10 @@ pub(crate) fn locomotion_cells(rows: &[LocomotionRow]) -> (Vec<&'static str>, Ve
         "final return, last 10 gens (best seed)",
         "best evaluation (median)",
         "best evaluation (any seed)",
+        "seed-mean curve max",
         "paper max",
         "best / paper",
+        "seed-mean max / paper",
         "env steps",
         "machine h",
     ];
@@ -330,8 +385,10 @@ pub(crate) fn locomotion_cells(rows: &[LocomotionRow]) -> (Vec<&'static str>, Ve
                 f0(r.final_max),
                 f0(r.best_median),
                 f0(r.best_max),
+                f0(r.seed_mean_max),
                 r.paper_max.map_or("–".into(), f0),
                 r.paper_max.map_or("–".into(), |p| f2(r.best_max / p)),
+                r.paper_max.map_or("–".into(), |p| f2(r.seed_mean_max / p)),
                 steps(r.env_steps),
                 format!("{:.2}", r.machine_hours),
             ]
@@ -389,7 +446,7 @@ pub(crate) fn clustering_csv(rows: &[ClusteringRow]) -> String {
 /// The locomotion table as CSV.
 pub(crate) fn locomotion_csv(rows: &[LocomotionRow]) -> String {
     let mut s = String::from(
-        "cell,agent,model,seeds,final_median,final_max,best_median,best_max,paper_max,env_steps,machine_hours\n",
+        "cell,agent,model,seeds,final_median,final_max,best_median,best_max,seed_mean_max,paper_max,env_steps,machine_hours\n",
     );
     let n = |x: f64| {
         if x.is_finite() {
@@ -400,7 +457,7 @@ pub(crate) fn locomotion_csv(rows: &[LocomotionRow]) -> String {
     };
     for r in rows {
         s += &format!(
-            "{},{},\"{}\",{},{},{},{},{},{},{},{}\n",
+            "{},{},\"{}\",{},{},{},{},{},{},{},{},{}\n",
             r.group,
             r.agent,
             r.model,
@@ -409,6 +466,7 @@ pub(crate) fn locomotion_csv(rows: &[LocomotionRow]) -> String {
             n(r.final_max),
             n(r.best_median),
             n(r.best_max),
+            n(r.seed_mean_max),
             r.paper_max.map_or(String::new(), n),
             n(r.env_steps),
             n(r.machine_hours),
@@ -433,5 +491,34 @@ mod tests {
         assert_eq!(paper_max_return("hopper_3"), None);
         // Every line of the file parses.
         assert_eq!(PAPER_CLUSTERING.lines().skip(1).count(), 36);
+    }
+
+    /// A run whose evaluations returned `returns[i]` after `steps[i]` steps.
+    fn run(steps: &[f64], returns: &[f64]) -> RunData {
+        let mut csv = String::from("generation,total_env_steps,eval_return_l0,eval_return_l1\n");
+        for (g, (s, r)) in steps.iter().zip(returns).enumerate() {
+            csv += &format!("{g},{s},0,{r}\n");
+        }
+        RunData::fixture(&[], &csv)
+    }
+
+    #[test]
+    fn the_seed_mean_curve_averages_bins_before_seeds() {
+        // Bins are 1 step wide (20 steps, 20 bins). Seed a's single high
+        // evaluation at step 10.5 shares its bin with a low one.
+        let a = run(
+            &[0.5, 10.2, 10.5, 19.5, 20.0],
+            &[0.0, 100.0, 300.0, 50.0, 50.0],
+        );
+        let b = run(&[0.5, 10.9, 19.9], &[10.0, 100.0, 150.0]);
+        // Bin 10: (200 + 100) / 2; bin 19: (50 + 150) / 2; bin 0: 5.
+        assert_eq!(seed_mean_curve_max(&[a.clone(), b.clone()]), 150.0);
+        // Not the best single evaluation (300), nor the best seed's.
+        assert_eq!(seed_mean_curve_max(std::slice::from_ref(&a)), 200.0);
+        // A bin one seed has no evaluation in does not count.
+        let c = run(&[0.5], &[1000.0]);
+        let d = run(&[3.5, 20.0], &[7.0, 9.0]);
+        assert!(seed_mean_curve_max(&[c, d]).is_nan());
+        assert!(seed_mean_curve_max(&[]).is_nan());
     }
 }
