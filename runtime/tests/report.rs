@@ -243,7 +243,9 @@ fn a_locomotion_run_report_has_returns_beside_the_papers_maximum() {
     let csv = std::fs::read_to_string(out.dir.join("table.csv")).unwrap();
     let row = csv.lines().nth(1).unwrap();
     assert!(
-        row.starts_with("walker-s1,walker_7_main,\"FGNN\",1,925,925,1500,1500,2817,"),
+        // One seed, one evaluation per step bin: the seed-mean curve's
+        // maximum is the best evaluation.
+        row.starts_with("walker-s1,walker_7_main,\"FGNN\",1,925,925,1500,1500,1500,2817,"),
         "{row}"
     );
     let svg = std::fs::read_to_string(out.dir.join("return_normalised_vs_steps.svg")).unwrap();
