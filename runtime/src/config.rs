@@ -49,13 +49,18 @@ pub struct RunSection {
     /// Master seed: optimisers use `seed + level`, episodes derive theirs from it.
     #[serde(default = "default_seed")]
     pub seed: u64,
-    /// Generations to train; optional when `max_env_steps` bounds the run.
+    /// Generations to train; optional when a step budget bounds the run.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub generations: Option<u64>,
     /// Environment-step budget (training and evaluation steps): the run
     /// stops after the first generation whose total reaches it.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub max_env_steps: Option<u64>,
+    /// Training-step budget (evaluation steps not counted, as most RL
+    /// libraries count): the run stops after the first generation whose
+    /// training steps reach it. With `max_env_steps` too, whichever comes first.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub max_train_env_steps: Option<u64>,
     /// Stop once the task counts as solved ([`crate::metrics::solved`]:
     /// the mean success of the last 20 evaluations above 95 %).
     #[serde(default, skip_serializing_if = "is_false")]
@@ -83,16 +88,24 @@ pub struct RunSection {
 }
 
 impl RunSection {
-    /// The generation limit (unbounded when only `max_env_steps` is set).
+    /// The generation limit (unbounded when only a step budget is set).
     pub(crate) fn generation_limit(&self) -> u64 {
         self.generations.unwrap_or(u64::MAX)
     }
 
-    /// True once a run with `generations` done and `env_steps` taken has
-    /// reached either of its limits.
-    pub(crate) fn budget_reached(&self, generations: u64, env_steps: u64) -> bool {
+    /// True once a run with `generations` done, `env_steps` taken in all and
+    /// `train_env_steps` of them in training has reached any of its limits.
+    pub(crate) fn budget_reached(
+        &self,
+        generations: u64,
+        env_steps: u64,
+        train_env_steps: u64,
+    ) -> bool {
         generations >= self.generation_limit()
             || self.max_env_steps.is_some_and(|max| env_steps >= max)
+            || self
+                .max_train_env_steps
+                .is_some_and(|max| train_env_steps >= max)
     }
 }
 
@@ -286,16 +299,18 @@ impl RunConfig {
 
     /// Checks cross-field rules; the message names the field.
     pub fn validate(&self) -> Result<(), String> {
-        match (self.run.generations, self.run.max_env_steps) {
-            (None, None) => {
-                return Err(
-                    "run.generations or run.max_env_steps must be set (the run needs a limit)"
-                        .into(),
-                )
+        let r = &self.run;
+        if r.generations.is_none() && r.max_env_steps.is_none() && r.max_train_env_steps.is_none() {
+            return Err("run.generations, run.max_env_steps or run.max_train_env_steps must be set (the run needs a limit)".into());
+        }
+        for (key, value) in [
+            ("run.generations", r.generations),
+            ("run.max_env_steps", r.max_env_steps),
+            ("run.max_train_env_steps", r.max_train_env_steps),
+        ] {
+            if value == Some(0) {
+                return Err(format!("{key} must be at least 1"));
             }
-            (Some(0), _) => return Err("run.generations must be at least 1".into()),
-            (_, Some(0)) => return Err("run.max_env_steps must be at least 1".into()),
-            _ => {}
         }
         if self.run.episodes_per_candidate == 0 {
             return Err("run.episodes_per_candidate must be at least 1".into());

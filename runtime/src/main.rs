@@ -13,7 +13,7 @@ use fgrl_runtime::bench::suite::ClusteringBench;
 use fgrl_runtime::config::RunConfig;
 use fgrl_runtime::exit;
 use fgrl_runtime::metrics::GenerationRecord;
-use fgrl_runtime::train::{eval_run, Experiment};
+use fgrl_runtime::train::{eval_run, Experiment, NewLimits};
 use fgrl_runtime::trajectory::write_trajectory;
 
 #[derive(Parser)]
@@ -56,6 +56,10 @@ enum Command {
         /// New environment-step budget (default: the config's `run.max_env_steps`).
         #[arg(long)]
         max_env_steps: Option<u64>,
+        /// New training-step budget, evaluation not counted (default: the
+        /// config's `run.max_train_env_steps`).
+        #[arg(long)]
+        max_train_env_steps: Option<u64>,
         /// No progress bar.
         #[arg(long)]
         quiet: bool,
@@ -406,10 +410,16 @@ fn run_command(command: Command) -> Result<()> {
             run_dir,
             generations,
             max_env_steps,
+            max_train_env_steps,
             quiet,
         } => {
             let stop = install_ctrl_c()?;
-            let mut exp = Experiment::resume_with(&run_dir, generations, max_env_steps)?;
+            let new_limits = NewLimits {
+                generations,
+                max_env_steps,
+                max_train_env_steps,
+            };
+            let mut exp = Experiment::resume_with(&run_dir, new_limits)?;
             eprintln!(
                 "fgrl: resuming {} at generation {}{}",
                 run_dir.display(),
@@ -806,15 +816,28 @@ fn limits(cfg: &RunConfig) -> String {
     if let Some(m) = cfg.run.max_env_steps {
         s += &format!("{} {m} env steps", if s.is_empty() { " of" } else { " or" });
     }
+    if let Some(m) = cfg.run.max_train_env_steps {
+        s += &format!(
+            "{} {m} training env steps",
+            if s.is_empty() { " of" } else { " or" }
+        );
+    }
     s
 }
 
 fn drive(exp: &mut Experiment, stop: &AtomicBool, quiet: bool) -> Result<()> {
     // A step budget is the bar's unit when there is one: generations then
-    // vary in length and their number is not known in advance.
-    let budget = exp.config().run.max_env_steps;
-    let target = exp.config().run.generations;
+    // vary in length and their number is not known in advance. With only a
+    // training-step budget the bar counts training steps.
+    let run = &exp.config().run;
+    let train_only = run.max_env_steps.is_none() && run.max_train_env_steps.is_some();
+    let budget = run.max_env_steps.or(run.max_train_env_steps);
+    let target = run.generations;
     let (length, template) = match budget {
+        Some(steps) if train_only => (
+            steps,
+            "{spinner} {human_pos}/{human_len} training steps [{bar:30}] {elapsed_precise} ETA {eta} {msg}",
+        ),
         Some(steps) => (
             steps,
             "{spinner} {human_pos}/{human_len} steps [{bar:30}] {elapsed_precise} ETA {eta} {msg}",
@@ -842,11 +865,21 @@ fn drive(exp: &mut Experiment, stop: &AtomicBool, quiet: bool) -> Result<()> {
             generation
         }
     };
-    bar.set_position(position(exp.generation(), exp.progress().env_steps));
+    let progress = exp.progress();
+    let mut train_steps = progress.train_env_steps;
+    let steps_of = |total: u64, train: u64| if train_only { train } else { total };
+    bar.set_position(position(
+        exp.generation(),
+        steps_of(progress.env_steps, train_steps),
+    ));
     let print_lines = quiet || bar.is_hidden();
     let of = target.map_or(String::new(), |t| format!("/{t}"));
     let finished = exp.run(stop, |r| {
-        bar.set_position(position(r.generation + 1, r.total_env_steps));
+        train_steps += r.train_env_steps;
+        bar.set_position(position(
+            r.generation + 1,
+            steps_of(r.total_env_steps, train_steps),
+        ));
         let mut line = describe(r);
         if budget.is_some() {
             line = format!("gen {} | {line}", r.generation + 1);

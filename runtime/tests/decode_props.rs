@@ -22,6 +22,7 @@ const KEYS: &[&str] = &[
     "run.seed",
     "run.generations",
     "run.max_env_steps",
+    "run.max_train_env_steps",
     "run.episodes_per_candidate",
     "run.eval_episodes",
     "run.threads",

@@ -195,6 +195,84 @@ fn step_budget_stops_after_the_first_generation_that_reaches_it() {
     assert_eq!(exp.generation(), 2);
 }
 
+/// `run.max_train_env_steps`: the run stops after the first generation whose
+/// training steps (evaluation not counted) reach the budget, and a run
+/// resumed from a checkpoint that did not keep its training steps (written
+/// before they were counted) recounts them from its metrics.
+#[test]
+fn training_step_budget_counts_training_steps_only() {
+    use fgrl_trainer::{Checkpointer, FileCheckpointer};
+    let whole = tempfile::tempdir().unwrap();
+    let mut exp = Experiment::create(
+        common::config("configs/clustering/fgnn.toml", SMALL),
+        whole.path(),
+    )
+    .unwrap();
+    assert!(exp.run(&AtomicBool::new(false), |_| {}).unwrap());
+    let metrics =
+        fgrl_runtime::metrics::MetricsTable::read(&whole.path().join(files::METRICS)).unwrap();
+    let per_gen = metrics.column("train_env_steps").unwrap();
+    let totals = metrics.column("total_env_steps").unwrap();
+    let cumulative: Vec<u64> = per_gen
+        .iter()
+        .scan(0.0, |sum, s| {
+            *sum += s;
+            Some(*sum as u64)
+        })
+        .collect();
+    // Evaluation steps make the totals larger: the same budget on them
+    // would stop at generation 3, not 4.
+    assert!(
+        totals[3] as u64 > cumulative[3] + 1,
+        "{totals:?} {cumulative:?}"
+    );
+    let rows = common::deterministic_rows(&whole.path().join(files::METRICS));
+    for (budget, last) in [
+        (cumulative[2] + 1, 3usize),
+        (cumulative[3], 3),
+        (cumulative[3] + 1, 4),
+    ] {
+        let cut = tempfile::tempdir().unwrap();
+        let mut o = SMALL.to_vec();
+        let b = format!("run.max_train_env_steps={budget}");
+        o.extend([b.as_str(), "run.generations=1000"]);
+        let mut exp = Experiment::create(
+            common::config("configs/clustering/fgnn.toml", &o),
+            cut.path(),
+        )
+        .unwrap();
+        assert!(exp.run(&AtomicBool::new(false), |_| {}).unwrap());
+        assert_eq!(exp.generation(), last as u64 + 1, "budget {budget}");
+        assert_eq!(exp.progress().train_env_steps, cumulative[last]);
+        let got = common::deterministic_rows(&cut.path().join(files::METRICS));
+        assert_eq!(got, rows[..=last], "budget {budget}");
+    }
+    // Two generations, then a checkpoint without its training steps.
+    let old = tempfile::tempdir().unwrap();
+    let mut cfg = common::config("configs/clustering/fgnn.toml", SMALL);
+    cfg.run.generations = None;
+    cfg.run.max_train_env_steps = Some(cumulative[1]);
+    let mut exp = Experiment::create(cfg, old.path()).unwrap();
+    assert!(exp.run(&AtomicBool::new(false), |_| {}).unwrap());
+    assert_eq!(exp.generation(), 2);
+    drop(exp);
+    let ck_file = FileCheckpointer::new(old.path().join(files::CHECKPOINT));
+    let mut ck = ck_file.load().unwrap().unwrap();
+    ck.progress.train_env_steps = 0;
+    ck_file.save(&ck).unwrap();
+    let limits = fgrl_runtime::train::NewLimits {
+        max_train_env_steps: Some(cumulative[3]),
+        ..Default::default()
+    };
+    let mut exp = Experiment::resume_with(old.path(), limits).unwrap();
+    assert!(exp.run(&AtomicBool::new(false), |_| {}).unwrap());
+    assert_eq!(exp.generation(), 4);
+    assert_eq!(
+        common::deterministic_rows(&old.path().join(files::METRICS)),
+        rows[..4]
+    );
+}
+
 /// `run.tensorboard`: the event file read back holds every generation's
 /// figures as `metrics.csv` has them, once each, also after a resume that
 /// redoes the generations written after the last checkpoint.

@@ -50,8 +50,13 @@ pub struct BestParams {
 /// Run progress kept beside the optimiser state.
 #[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
 pub struct RunProgress {
-    /// Environment steps so far.
+    /// Environment steps so far (training and evaluation).
     pub env_steps: u64,
+    /// Training environment steps so far (evaluation not counted). Absent
+    /// from checkpoints written before it was kept: 0 there, and the
+    /// runtime recounts it from the run's metrics on resume.
+    #[serde(default)]
+    pub train_env_steps: u64,
     /// Wall seconds spent in generations so far.
     pub wall_seconds: f64,
     /// Evaluation success rate of every generation so far (for the running mean).

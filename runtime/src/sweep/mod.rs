@@ -35,6 +35,7 @@ use fgrl_trainer::checkpoint::write_atomic;
 pub(crate) const SCHEDULE_KEYS: &[&str] = &[
     "run.generations",
     "run.max_env_steps",
+    "run.max_train_env_steps",
     "run.stop_when_solved",
     "run.threads",
     "run.checkpoint_every",
@@ -415,6 +416,7 @@ struct Tracker {
 struct CellLimits {
     generations: Option<u64>,
     max_env_steps: Option<u64>,
+    max_train_env_steps: Option<u64>,
 }
 
 impl Tracker {
@@ -437,16 +439,23 @@ impl Tracker {
         };
         let l = self.limits[i];
         let by_gens = l.generations.map(|g| (g as f64 - done).max(0.0));
-        let by_steps = l.max_env_steps.map(|m| {
+        let to_go = |m: u64| {
             ((m as f64 - c.env_steps_done as f64) / steps_per_gen.max(1.0))
                 .ceil()
                 .max(0.0)
-        });
-        let gens = match (by_gens, by_steps) {
-            (Some(a), Some(b)) => a.min(b),
-            (Some(a), None) | (None, Some(a)) => a,
-            (None, None) => 0.0,
         };
+        // The index counts all steps, so a training-step budget is
+        // estimated as if evaluation steps were training ones: an ETA a
+        // little short (evaluation is about a tenth of a MuJoCo run's steps).
+        let gens = [
+            by_gens,
+            l.max_env_steps.map(to_go),
+            l.max_train_env_steps.map(to_go),
+        ]
+        .into_iter()
+        .flatten()
+        .reduce(f64::min)
+        .unwrap_or(0.0);
         let spg = self.seconds_per_generation(i).unwrap_or(fallback_spg);
         (gens, gens * spg)
     }
@@ -576,6 +585,7 @@ pub fn run(
         .map(|(_, c)| CellLimits {
             generations: c.run.generations,
             max_env_steps: c.run.max_env_steps,
+            max_train_env_steps: c.run.max_train_env_steps,
         })
         .collect();
     let tracker = Mutex::new(Tracker {

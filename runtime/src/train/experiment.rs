@@ -24,6 +24,17 @@ use super::error::{run_dir_err, TrainError};
 use super::evaluation::{mean, summarize, EvalSummary};
 use super::folder::{files, run_folder_config, write_status, RunStatus};
 
+/// Limits a resumed run takes instead of its config's (`None` keeps that one).
+#[derive(Clone, Copy, Debug, Default)]
+pub struct NewLimits {
+    /// `run.generations`.
+    pub generations: Option<u64>,
+    /// `run.max_env_steps`.
+    pub max_env_steps: Option<u64>,
+    /// `run.max_train_env_steps`.
+    pub max_train_env_steps: Option<u64>,
+}
+
 /// A training run bound to its run folder.
 pub struct Experiment {
     config: RunConfig,
@@ -199,22 +210,27 @@ impl Experiment {
 
     /// Reopens a run folder at its latest checkpoint; `generations` extends the target.
     pub fn resume(run_dir: &Path, generations: Option<u64>) -> Result<Self, TrainError> {
-        Self::resume_with(run_dir, generations, None)
+        Self::resume_with(
+            run_dir,
+            NewLimits {
+                generations,
+                ..NewLimits::default()
+            },
+        )
     }
 
-    /// [`Experiment::resume`], also replacing the environment-step budget.
-    pub fn resume_with(
-        run_dir: &Path,
-        generations: Option<u64>,
-        max_env_steps: Option<u64>,
-    ) -> Result<Self, TrainError> {
+    /// [`Experiment::resume`], replacing the limits `limits` sets.
+    pub fn resume_with(run_dir: &Path, limits: NewLimits) -> Result<Self, TrainError> {
         let config_path = run_folder_config(run_dir)?;
         let mut config = RunConfig::load(&config_path, &[])?;
-        if let Some(g) = generations {
+        if let Some(g) = limits.generations {
             config.run.generations = Some(g);
         }
-        if let Some(s) = max_env_steps {
+        if let Some(s) = limits.max_env_steps {
             config.run.max_env_steps = Some(s);
+        }
+        if let Some(s) = limits.max_train_env_steps {
+            config.run.max_train_env_steps = Some(s);
         }
         let (proto, policy) = build_parts(&config)?;
         let checkpointer = FileCheckpointer::new(run_dir.join(files::CHECKPOINT));
@@ -231,6 +247,20 @@ impl Experiment {
             ck.generation,
         )
         .map_err(|e| run_dir_err(&run_dir.join(files::METRICS), e))?;
+        let mut progress = ck.progress;
+        if ck.generation > 0 && progress.train_env_steps == 0 {
+            // A checkpoint from before the training steps were kept: the
+            // metrics rows up to it hold them.
+            let path = run_dir.join(files::METRICS);
+            let rows =
+                crate::metrics::MetricsTable::read(&path).map_err(|e| run_dir_err(&path, e))?;
+            progress.train_env_steps = rows
+                .column("train_env_steps")
+                .unwrap_or_default()
+                .iter()
+                .take(ck.generation as usize)
+                .sum::<f64>() as u64;
+        }
         let runner = pool_runner(&config, proto, &policy)?;
         let mut exp = Experiment {
             checkpointer,
@@ -238,7 +268,7 @@ impl Experiment {
             config,
             policy,
             trainer,
-            progress: ck.progress,
+            progress,
             metrics,
             runner,
             prefetched: None,
@@ -321,10 +351,11 @@ impl Experiment {
 
     /// True once the run has reached its generation limit or its step budget.
     pub(crate) fn budget_reached(&self) -> bool {
-        self.config
-            .run
-            .budget_reached(self.trainer.generation(), self.progress.env_steps)
-            || (self.config.run.stop_when_solved && self.is_solved())
+        self.config.run.budget_reached(
+            self.trainer.generation(),
+            self.progress.env_steps,
+            self.progress.train_env_steps,
+        ) || (self.config.run.stop_when_solved && self.is_solved())
     }
 
     /// The task counts as solved ([`crate::metrics::solved`]) at the last generation.
@@ -455,6 +486,7 @@ impl Experiment {
         let last = self.config.run.budget_reached(
             self.trainer.generation(),
             self.progress.env_steps + train_steps,
+            self.progress.train_env_steps + train_steps,
         );
         let results = if !last && !stopping {
             let t = Instant::now();
@@ -496,6 +528,7 @@ impl Experiment {
         let levels = self.policy.num_levels();
         let eval_steps = eval.as_ref().map_or(0, |e| e.steps);
         self.progress.env_steps += counts.train_steps + eval_steps;
+        self.progress.train_env_steps += counts.train_steps;
         self.progress.wall_seconds += counts.wall;
         let success = eval.as_ref().map_or(f64::NAN, |e| e.success);
         self.progress.eval_success.push(success as f32);
@@ -615,7 +648,9 @@ impl Experiment {
             generations_done: self.recorded,
             generations_target: self.config.run.generations,
             env_steps_done: self.progress.env_steps,
+            train_env_steps_done: self.progress.train_env_steps,
             max_env_steps: self.config.run.max_env_steps,
+            max_train_env_steps: self.config.run.max_train_env_steps,
             error: None,
         };
         write_status(&self.run_dir, &s)

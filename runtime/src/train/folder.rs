@@ -52,9 +52,16 @@ pub struct RunStatus {
     /// Environment steps taken so far (training and evaluation).
     #[serde(default)]
     pub env_steps_done: u64,
+    /// Of them, training steps (absent from run folders written before
+    /// they were counted).
+    #[serde(default)]
+    pub train_env_steps_done: u64,
     /// The run's environment-step budget, if it has one.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub max_env_steps: Option<u64>,
+    /// The run's training-step budget, if it has one.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub max_train_env_steps: Option<u64>,
     /// With `failed`: why the run stopped before its first checkpoint.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub error: Option<String>,
@@ -74,7 +81,9 @@ pub fn mark_failed_start(run_dir: &Path, error: &str) -> Result<(), TrainError> 
         generations_done: 0,
         generations_target: None,
         env_steps_done: 0,
+        train_env_steps_done: 0,
         max_env_steps: None,
+        max_train_env_steps: None,
         error: Some(error.to_string()),
     };
     write_atomic(

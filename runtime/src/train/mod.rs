@@ -25,7 +25,7 @@ pub use crate::rollout::build_parts;
 pub use batch::{check_finite, BatchPhase, EpisodeBatch, EpisodeRunner, PoolRunner};
 pub use error::TrainError;
 pub use evaluation::{eval_run, evaluate, summarize, EvalSummary};
-pub use experiment::{initial_means, Experiment};
+pub use experiment::{initial_means, Experiment, NewLimits};
 pub use folder::{
     files, load_best, load_best_for, mark_failed_start, run_folder_config, RunStatus,
 };
