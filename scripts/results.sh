@@ -44,6 +44,8 @@ declare -A dest=(
     [probe-walker-subordinate]=results/mujoco/probe-walker-subordinate
     [probe-walker-goal-columns]=results/mujoco/probe-walker-goal-columns
     [probe-cheetah-goal-columns]=results/mujoco/probe-cheetah-goal-columns
+    [probe-cheetah-goal-scale]=results/mujoco/probe-cheetah-goal-scale
+    [probe-n10-budget]=results/clustering/probe-n10-budget
 )
 names=("$@")
 [ ${#names[@]} -gt 0 ] || names=("${!dest[@]}")
