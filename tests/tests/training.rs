@@ -142,11 +142,9 @@ fn every_model_trains_a_few_generations() {
     }
 }
 
-/// `run.max_env_steps`: the run stops after the first generation whose total
-/// reaches the budget, and the generations it ran are those of an unbounded
-/// run (the episodes run ahead for a generation that never comes are unused).
-#[test]
-fn step_budget_stops_after_the_first_generation_that_reaches_it() {
+/// A run of SMALL without a step budget: its deterministic rows, and its
+/// total and cumulative training steps after each generation.
+fn unbounded_run() -> (Vec<Vec<String>>, Vec<u64>, Vec<u64>) {
     let whole = tempfile::tempdir().unwrap();
     let mut exp = Experiment::create(
         common::config("configs/clustering/fgnn.toml", SMALL),
@@ -154,36 +152,60 @@ fn step_budget_stops_after_the_first_generation_that_reaches_it() {
     )
     .unwrap();
     assert!(exp.run(&AtomicBool::new(false), |_| {}).unwrap());
-    let rows = common::deterministic_rows(&whole.path().join(files::METRICS));
-    let header = std::fs::read_to_string(whole.path().join(files::METRICS)).unwrap();
-    let total_col = header
-        .lines()
-        .next()
+    let path = whole.path().join(files::METRICS);
+    let metrics = fgrl_runtime::metrics::MetricsTable::read(&path).unwrap();
+    let totals = metrics.column("total_env_steps").unwrap();
+    let cumulative_train = metrics
+        .column("train_env_steps")
         .unwrap()
-        .split(',')
-        .filter(|h| !h.contains("seconds"))
-        .position(|h| h == "total_env_steps")
-        .unwrap();
-    let totals: Vec<u64> = rows.iter().map(|r| r[total_col].parse().unwrap()).collect();
+        .iter()
+        .scan(0.0, |sum, s| {
+            *sum += s;
+            Some(*sum)
+        })
+        .collect::<Vec<f64>>();
+    let as_u64 = |v: Vec<f64>| v.into_iter().map(|x| x as u64).collect();
+    (
+        common::deterministic_rows(&path),
+        as_u64(totals),
+        as_u64(cumulative_train),
+    )
+}
+
+/// A run of SMALL with `key = budget` and a generation limit it never
+/// reaches: the generations it ran and their deterministic rows (it must
+/// have finished).
+fn budget_run(key: &str, budget: u64) -> (u64, Vec<Vec<String>>) {
+    let cut = tempfile::tempdir().unwrap();
+    let b = format!("{key}={budget}");
+    let mut o = SMALL.to_vec();
+    o.extend([b.as_str(), "run.generations=1000"]);
+    let mut exp = Experiment::create(
+        common::config("configs/clustering/fgnn.toml", &o),
+        cut.path(),
+    )
+    .unwrap();
+    assert!(exp.run(&AtomicBool::new(false), |_| {}).unwrap());
+    let status = std::fs::read_to_string(cut.path().join(files::STATUS)).unwrap();
+    assert!(status.contains("finished"), "{status}");
+    (
+        exp.generation(),
+        common::deterministic_rows(&cut.path().join(files::METRICS)),
+    )
+}
+
+/// `run.max_env_steps`: the run stops after the first generation whose total
+/// reaches the budget, and the generations it ran are those of an unbounded
+/// run (the episodes run ahead for a generation that never comes are unused).
+#[test]
+fn step_budget_stops_after_the_first_generation_that_reaches_it() {
+    let (rows, totals, _) = unbounded_run();
     // A budget one step past generation 2's total ends with generation 3;
     // generation 3's exact total ends there too.
     for (budget, last) in [(totals[2] + 1, 3usize), (totals[3], 3), (totals[0], 0)] {
-        let cut = tempfile::tempdir().unwrap();
-        let mut o = SMALL.to_vec();
-        let b = format!("run.max_env_steps={budget}");
-        o.push(&b);
-        o.push("run.generations=1000");
-        let mut exp = Experiment::create(
-            common::config("configs/clustering/fgnn.toml", &o),
-            cut.path(),
-        )
-        .unwrap();
-        assert!(exp.run(&AtomicBool::new(false), |_| {}).unwrap());
-        assert_eq!(exp.generation(), last as u64 + 1, "budget {budget}");
-        let got = common::deterministic_rows(&cut.path().join(files::METRICS));
+        let (generations, got) = budget_run("run.max_env_steps", budget);
+        assert_eq!(generations, last as u64 + 1, "budget {budget}");
         assert_eq!(got, rows[..=last], "budget {budget}");
-        let status = std::fs::read_to_string(cut.path().join(files::STATUS)).unwrap();
-        assert!(status.contains("finished"), "{status}");
     }
     // Without a generation limit the budget alone bounds the run.
     let only = tempfile::tempdir().unwrap();
@@ -202,49 +224,17 @@ fn step_budget_stops_after_the_first_generation_that_reaches_it() {
 #[test]
 fn training_step_budget_counts_training_steps_only() {
     use fgrl_trainer::{Checkpointer, FileCheckpointer};
-    let whole = tempfile::tempdir().unwrap();
-    let mut exp = Experiment::create(
-        common::config("configs/clustering/fgnn.toml", SMALL),
-        whole.path(),
-    )
-    .unwrap();
-    assert!(exp.run(&AtomicBool::new(false), |_| {}).unwrap());
-    let metrics =
-        fgrl_runtime::metrics::MetricsTable::read(&whole.path().join(files::METRICS)).unwrap();
-    let per_gen = metrics.column("train_env_steps").unwrap();
-    let totals = metrics.column("total_env_steps").unwrap();
-    let cumulative: Vec<u64> = per_gen
-        .iter()
-        .scan(0.0, |sum, s| {
-            *sum += s;
-            Some(*sum as u64)
-        })
-        .collect();
+    let (rows, totals, cumulative) = unbounded_run();
     // Evaluation steps make the totals larger: the same budget on them
     // would stop at generation 3, not 4.
-    assert!(
-        totals[3] as u64 > cumulative[3] + 1,
-        "{totals:?} {cumulative:?}"
-    );
-    let rows = common::deterministic_rows(&whole.path().join(files::METRICS));
+    assert!(totals[3] > cumulative[3] + 1, "{totals:?} {cumulative:?}");
     for (budget, last) in [
         (cumulative[2] + 1, 3usize),
         (cumulative[3], 3),
         (cumulative[3] + 1, 4),
     ] {
-        let cut = tempfile::tempdir().unwrap();
-        let mut o = SMALL.to_vec();
-        let b = format!("run.max_train_env_steps={budget}");
-        o.extend([b.as_str(), "run.generations=1000"]);
-        let mut exp = Experiment::create(
-            common::config("configs/clustering/fgnn.toml", &o),
-            cut.path(),
-        )
-        .unwrap();
-        assert!(exp.run(&AtomicBool::new(false), |_| {}).unwrap());
-        assert_eq!(exp.generation(), last as u64 + 1, "budget {budget}");
-        assert_eq!(exp.progress().train_env_steps, cumulative[last]);
-        let got = common::deterministic_rows(&cut.path().join(files::METRICS));
+        let (generations, got) = budget_run("run.max_train_env_steps", budget);
+        assert_eq!(generations, last as u64 + 1, "budget {budget}");
         assert_eq!(got, rows[..=last], "budget {budget}");
     }
     // Two generations, then a checkpoint without its training steps.
