@@ -261,6 +261,25 @@ fn training_step_budget_counts_training_steps_only() {
         common::deterministic_rows(&old.path().join(files::METRICS)),
         rows[..4]
     );
+    drop(exp);
+    // The folder keeps the new budget: a plain resume does not go back to
+    // the old one.
+    let exp = Experiment::resume(old.path(), None).unwrap();
+    assert_eq!(exp.config().run.max_train_env_steps, Some(cumulative[3]));
+    drop(exp);
+    // A bad new limit is refused with its key and the folder's config named.
+    let zero = fgrl_runtime::train::NewLimits {
+        max_train_env_steps: Some(0),
+        ..Default::default()
+    };
+    let e = Experiment::resume_with(old.path(), zero)
+        .err()
+        .expect("a zero budget is refused")
+        .to_string();
+    assert!(
+        e.contains("run.max_train_env_steps must be at least 1") && e.contains("config.toml"),
+        "{e}"
+    );
 }
 
 /// `run.tensorboard`: the event file read back holds every generation's

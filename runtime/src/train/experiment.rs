@@ -219,19 +219,21 @@ impl Experiment {
         )
     }
 
-    /// [`Experiment::resume`], replacing the limits `limits` sets.
+    /// [`Experiment::resume`], replacing the limits `limits` sets. The run
+    /// folder's `config.toml` keeps the new ones (as a sweep's cell keeps
+    /// its new schedule keys), so a later resume does not go back to the old.
     pub fn resume_with(run_dir: &Path, limits: NewLimits) -> Result<Self, TrainError> {
         let config_path = run_folder_config(run_dir)?;
-        let mut config = RunConfig::load(&config_path, &[])?;
-        if let Some(g) = limits.generations {
-            config.run.generations = Some(g);
-        }
-        if let Some(s) = limits.max_env_steps {
-            config.run.max_env_steps = Some(s);
-        }
-        if let Some(s) = limits.max_train_env_steps {
-            config.run.max_train_env_steps = Some(s);
-        }
+        // As overrides, so that the config's own checks name a bad value.
+        let overrides: Vec<String> = [
+            ("run.generations", limits.generations),
+            ("run.max_env_steps", limits.max_env_steps),
+            ("run.max_train_env_steps", limits.max_train_env_steps),
+        ]
+        .into_iter()
+        .filter_map(|(key, value)| value.map(|v| format!("{key}={v}")))
+        .collect();
+        let config = RunConfig::load(&config_path, &overrides)?;
         let (proto, policy) = build_parts(&config)?;
         let checkpointer = FileCheckpointer::new(run_dir.join(files::CHECKPOINT));
         let ck = checkpointer.load()?.ok_or_else(|| {
@@ -285,6 +287,9 @@ impl Experiment {
                 crate::tensorboard::EventWriter::start(run_dir, Some(&rows))
                     .map_err(|e| run_dir_err(run_dir, e))?,
             );
+        }
+        if !overrides.is_empty() {
+            write_atomic(&config_path, exp.config.to_toml().as_bytes())?;
         }
         exp.write_status("running")?;
         Ok(exp)
