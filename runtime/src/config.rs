@@ -101,11 +101,29 @@ impl RunSection {
         env_steps: u64,
         train_env_steps: u64,
     ) -> bool {
-        generations >= self.generation_limit()
-            || self.max_env_steps.is_some_and(|max| env_steps >= max)
-            || self
-                .max_train_env_steps
-                .is_some_and(|max| train_env_steps >= max)
+        self.limit_reached(generations, env_steps, train_env_steps)
+            .is_some()
+    }
+
+    /// The key of the first limit such a run has reached, if any.
+    pub(crate) fn limit_reached(
+        &self,
+        generations: u64,
+        env_steps: u64,
+        train_env_steps: u64,
+    ) -> Option<&'static str> {
+        if generations >= self.generation_limit() {
+            Some("run.generations")
+        } else if self.max_env_steps.is_some_and(|max| env_steps >= max) {
+            Some("run.max_env_steps")
+        } else if self
+            .max_train_env_steps
+            .is_some_and(|max| train_env_steps >= max)
+        {
+            Some("run.max_train_env_steps")
+        } else {
+            None
+        }
     }
 }
 

@@ -420,6 +420,18 @@ fn run_command(command: Command) -> Result<()> {
                 max_train_env_steps,
             };
             let mut exp = Experiment::resume_with(&run_dir, new_limits)?;
+            if let Some(key) = exp.limit_reached() {
+                // Say so rather than print "done" for a run that ran nothing.
+                eprintln!(
+                    "fgrl: {} has already reached its limit {key} at generation {}{}; \
+                     nothing to run (raise it with --generations, --max-env-steps or \
+                     --max-train-env-steps)",
+                    run_dir.display(),
+                    exp.generation(),
+                    limits(exp.config())
+                );
+                return Ok(());
+            }
             eprintln!(
                 "fgrl: resuming {} at generation {}{}",
                 run_dir.display(),

@@ -176,6 +176,15 @@ fn unbounded_run() -> (Vec<Vec<String>>, Vec<u64>, Vec<u64>) {
 /// reaches: the generations it ran and their deterministic rows (it must
 /// have finished).
 fn budget_run(key: &str, budget: u64) -> (u64, Vec<Vec<String>>) {
+    let (generations, cut) = budget_run_folder(key, budget);
+    (
+        generations,
+        common::deterministic_rows(&cut.path().join(files::METRICS)),
+    )
+}
+
+/// [`budget_run`]'s run: the generations it ran and its folder.
+fn budget_run_folder(key: &str, budget: u64) -> (u64, tempfile::TempDir) {
     let cut = tempfile::tempdir().unwrap();
     let b = format!("{key}={budget}");
     let mut o = SMALL.to_vec();
@@ -188,10 +197,7 @@ fn budget_run(key: &str, budget: u64) -> (u64, Vec<Vec<String>>) {
     assert!(exp.run(&AtomicBool::new(false), |_| {}).unwrap());
     let status = std::fs::read_to_string(cut.path().join(files::STATUS)).unwrap();
     assert!(status.contains("finished"), "{status}");
-    (
-        exp.generation(),
-        common::deterministic_rows(&cut.path().join(files::METRICS)),
-    )
+    (exp.generation(), cut)
 }
 
 /// `run.max_env_steps`: the run stops after the first generation whose total
@@ -200,6 +206,10 @@ fn budget_run(key: &str, budget: u64) -> (u64, Vec<Vec<String>>) {
 #[test]
 fn step_budget_stops_after_the_first_generation_that_reaches_it() {
     let (rows, totals, _) = unbounded_run();
+    let (_, dir) = budget_run_folder("run.max_env_steps", totals[1]);
+    let exp = Experiment::resume(dir.path(), None).unwrap();
+    assert_eq!(exp.limit_reached(), Some("run.max_env_steps"));
+    drop(exp);
     // A budget one step past generation 2's total ends with generation 3;
     // generation 3's exact total ends there too.
     for (budget, last) in [(totals[2] + 1, 3usize), (totals[3], 3), (totals[0], 0)] {
@@ -266,6 +276,8 @@ fn training_step_budget_counts_training_steps_only() {
     // the old one.
     let exp = Experiment::resume(old.path(), None).unwrap();
     assert_eq!(exp.config().run.max_train_env_steps, Some(cumulative[3]));
+    // It has nothing to run, and says which limit it reached.
+    assert_eq!(exp.limit_reached(), Some("run.max_train_env_steps"));
     drop(exp);
     // A bad new limit is refused with its key and the folder's config named.
     let zero = fgrl_runtime::train::NewLimits {

@@ -356,11 +356,25 @@ impl Experiment {
 
     /// True once the run has reached its generation limit or its step budget.
     pub(crate) fn budget_reached(&self) -> bool {
-        self.config.run.budget_reached(
-            self.trainer.generation(),
-            self.progress.env_steps,
-            self.progress.train_env_steps,
-        ) || (self.config.run.stop_when_solved && self.is_solved())
+        self.limit_reached().is_some()
+    }
+
+    /// The config key of the limit the run has reached (`run.generations`,
+    /// `run.max_env_steps`, `run.max_train_env_steps`, or
+    /// `run.stop_when_solved` once solved), if any: a resume that would run
+    /// nothing can say which one to raise.
+    pub fn limit_reached(&self) -> Option<&'static str> {
+        self.config
+            .run
+            .limit_reached(
+                self.trainer.generation(),
+                self.progress.env_steps,
+                self.progress.train_env_steps,
+            )
+            .or_else(|| {
+                (self.config.run.stop_when_solved && self.is_solved())
+                    .then_some("run.stop_when_solved")
+            })
     }
 
     /// The task counts as solved ([`crate::metrics::solved`]) at the last generation.
