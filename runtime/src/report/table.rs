@@ -286,6 +286,17 @@ pub(crate) fn locomotion_row(group: &Group) -> Option<LocomotionRow> {
     })
 }
 
+/// A ratio to the paper's value, to two decimals, except that one short of
+/// the paper that would round to 1.00 is cut to three (0.9969 reads 0.996):
+/// only a figure that reaches the paper's reads 1.00.
+fn ratio(x: f64) -> String {
+    if (0.995..1.0).contains(&x) {
+        format!("{:.3}", (x * 1000.0).floor() / 1000.0)
+    } else {
+        f2(x)
+    }
+}
+
 fn f2(x: f64) -> String {
     if x.is_finite() {
         format!("{x:.2}")
@@ -387,8 +398,9 @@ pub(crate) fn locomotion_cells(rows: &[LocomotionRow]) -> (Vec<&'static str>, Ve
                 f0(r.best_max),
                 f0(r.seed_mean_max),
                 r.paper_max.map_or("–".into(), f0),
-                r.paper_max.map_or("–".into(), |p| f2(r.best_max / p)),
-                r.paper_max.map_or("–".into(), |p| f2(r.seed_mean_max / p)),
+                r.paper_max.map_or("–".into(), |p| ratio(r.best_max / p)),
+                r.paper_max
+                    .map_or("–".into(), |p| ratio(r.seed_mean_max / p)),
                 steps(r.env_steps),
                 format!("{:.2}", r.machine_hours),
             ]
@@ -491,6 +503,16 @@ mod tests {
         assert_eq!(paper_max_return("hopper_3"), None);
         // Every line of the file parses.
         assert_eq!(PAPER_CLUSTERING.lines().skip(1).count(), 36);
+    }
+
+    #[test]
+    fn a_ratio_short_of_the_paper_never_reads_as_reaching_it() {
+        assert_eq!(ratio(1912.0 / 1918.0), "0.996");
+        assert_eq!(ratio(0.9999), "0.999");
+        assert_eq!(ratio(1.0), "1.00");
+        assert_eq!(ratio(3328.0 / 3175.0), "1.05");
+        assert_eq!(ratio(2338.0 / 2817.0), "0.83");
+        assert_eq!(ratio(f64::NAN), "–");
     }
 
     /// A run whose evaluations returned `returns[i]` after `steps[i]` steps.
