@@ -430,6 +430,8 @@ fn run_command(command: Command) -> Result<()> {
                     exp.generation(),
                     limits(exp.config())
                 );
+                // Runs no generation; marks the folder finished again.
+                exp.run(&stop, |_| {})?;
                 return Ok(());
             }
             eprintln!(

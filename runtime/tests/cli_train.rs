@@ -91,6 +91,26 @@ fn ctrl_c_checkpoints_and_resume_finishes_identically() {
         rows(&whole.path().join("run/metrics.csv")),
         "interrupted at {done} generations"
     );
+    // Resumed again at its limit: it says which limit, runs nothing and
+    // stays finished.
+    let out = fgrl()
+        .arg("resume")
+        .arg(&dir)
+        .arg("--quiet")
+        .output()
+        .unwrap();
+    assert!(out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        err.contains("already reached its limit run.generations"),
+        "{err}"
+    );
+    let status = std::fs::read_to_string(dir.join("run.json")).unwrap();
+    assert!(status.contains("finished"), "{status}");
+    assert_eq!(
+        rows(&dir.join("metrics.csv")),
+        rows(&whole.path().join("run/metrics.csv"))
+    );
 }
 
 #[test]
