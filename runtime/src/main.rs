@@ -821,20 +821,19 @@ fn describe(r: &GenerationRecord) -> String {
     s
 }
 
-/// " of N generations" and/or " of S env steps": the run's limits, for messages.
+/// " of N generations or S env steps ...": the run's limits, for messages.
 fn limits(cfg: &RunConfig) -> String {
+    let r = &cfg.run;
     let mut s = String::new();
-    if let Some(g) = cfg.run.generations {
-        s += &format!(" of {g} generations");
-    }
-    if let Some(m) = cfg.run.max_env_steps {
-        s += &format!("{} {m} env steps", if s.is_empty() { " of" } else { " or" });
-    }
-    if let Some(m) = cfg.run.max_train_env_steps {
-        s += &format!(
-            "{} {m} training env steps",
-            if s.is_empty() { " of" } else { " or" }
-        );
+    for (limit, unit) in [
+        (r.generations, "generations"),
+        (r.max_env_steps, "env steps"),
+        (r.max_train_env_steps, "training env steps"),
+    ] {
+        if let Some(n) = limit {
+            let joint = if s.is_empty() { " of" } else { " or" };
+            s += &format!("{joint} {n} {unit}");
+        }
     }
     s
 }

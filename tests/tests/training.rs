@@ -200,6 +200,16 @@ fn budget_run_folder(key: &str, budget: u64) -> (u64, tempfile::TempDir) {
     (exp.generation(), cut)
 }
 
+/// Runs [`budget_run`] for each `(budget, last)`: it must stop after
+/// generation `last` with the unbounded run's rows up to it.
+fn assert_budget_stops(key: &str, cases: &[(u64, usize)], rows: &[Vec<String>]) {
+    for &(budget, last) in cases {
+        let (generations, got) = budget_run(key, budget);
+        assert_eq!(generations, last as u64 + 1, "{key} {budget}");
+        assert_eq!(got, rows[..=last], "{key} {budget}");
+    }
+}
+
 /// `run.max_env_steps`: the run stops after the first generation whose total
 /// reaches the budget, and the generations it ran are those of an unbounded
 /// run (the episodes run ahead for a generation that never comes are unused).
@@ -212,11 +222,11 @@ fn step_budget_stops_after_the_first_generation_that_reaches_it() {
     drop(exp);
     // A budget one step past generation 2's total ends with generation 3;
     // generation 3's exact total ends there too.
-    for (budget, last) in [(totals[2] + 1, 3usize), (totals[3], 3), (totals[0], 0)] {
-        let (generations, got) = budget_run("run.max_env_steps", budget);
-        assert_eq!(generations, last as u64 + 1, "budget {budget}");
-        assert_eq!(got, rows[..=last], "budget {budget}");
-    }
+    assert_budget_stops(
+        "run.max_env_steps",
+        &[(totals[2] + 1, 3), (totals[3], 3), (totals[0], 0)],
+        &rows,
+    );
     // Without a generation limit the budget alone bounds the run.
     let only = tempfile::tempdir().unwrap();
     let mut cfg = common::config("configs/clustering/fgnn.toml", SMALL);
@@ -238,15 +248,15 @@ fn training_step_budget_counts_training_steps_only() {
     // Evaluation steps make the totals larger: the same budget on them
     // would stop at generation 3, not 4.
     assert!(totals[3] > cumulative[3] + 1, "{totals:?} {cumulative:?}");
-    for (budget, last) in [
-        (cumulative[2] + 1, 3usize),
-        (cumulative[3], 3),
-        (cumulative[3] + 1, 4),
-    ] {
-        let (generations, got) = budget_run("run.max_train_env_steps", budget);
-        assert_eq!(generations, last as u64 + 1, "budget {budget}");
-        assert_eq!(got, rows[..=last], "budget {budget}");
-    }
+    assert_budget_stops(
+        "run.max_train_env_steps",
+        &[
+            (cumulative[2] + 1, 3),
+            (cumulative[3], 3),
+            (cumulative[3] + 1, 4),
+        ],
+        &rows,
+    );
     // Two generations, then a checkpoint without its training steps.
     let old = tempfile::tempdir().unwrap();
     let mut cfg = common::config("configs/clustering/fgnn.toml", SMALL);
