@@ -13,30 +13,15 @@ use crate::config::RunConfig;
 use crate::exit;
 use crate::launch::{launch, LaunchPlan};
 use crate::metrics::GenerationRecord;
-pub use crate::roles::args::{PolicyArgs, RoleRun, SimArgs, TrainerArgs};
+pub use crate::roles::args::{LimitArgs, PolicyArgs, RoleRun, SimArgs, StartArgs, TrainerArgs};
 use crate::roles::{run_policy, run_sim, run_trainer, TrainerStart};
 
 /// `fgrl launch`.
 #[derive(clap::Args, Debug)]
 pub struct LaunchArgs {
-    /// Run config (TOML) with a `[processes]` table.
-    #[arg(required_unless_present = "resume")]
-    pub config: Option<PathBuf>,
-    /// Override a config value, e.g. `--set processes.sim.count=2` (repeatable).
-    #[arg(long = "set", value_name = "KEY=VALUE")]
-    pub set: Vec<String>,
-    /// Master seed (same as `--set run.seed=N`).
-    #[arg(long)]
-    pub seed: Option<u64>,
-    /// Run folder (default: runs/NAME-sSEED-YYYYMMDD-HHMMSS, UTC).
-    #[arg(long)]
-    pub out: Option<PathBuf>,
-    /// Continue the run in this folder instead of starting one.
-    #[arg(long, conflicts_with_all = ["config", "out"])]
-    pub resume: Option<PathBuf>,
-    /// New generation target (with --resume).
-    #[arg(long, requires = "resume")]
-    pub generations: Option<u64>,
+    /// The run (its config needs a `[processes]` table).
+    #[command(flatten)]
+    pub start: StartArgs,
     /// Run id naming the shared-memory resources (default: from name, pid and time).
     #[arg(long)]
     pub run_id: Option<String>,
@@ -105,7 +90,7 @@ pub fn trainer(a: TrainerArgs) -> Result<i32> {
     let start = match (&a.resume, &a.config, &a.out) {
         (Some(dir), _, _) => TrainerStart::Resume {
             dir: dir.clone(),
-            generations: a.generations,
+            limits: a.limits.into(),
         },
         (None, Some(c), Some(out)) => TrainerStart::New {
             config: Box::new(RunConfig::load(c, &a.set)?),
@@ -145,27 +130,23 @@ pub fn trainer(a: TrainerArgs) -> Result<i32> {
 
 /// `fgrl launch`: exit code (0 finished, 130 interrupted).
 pub fn launch_cmd(a: LaunchArgs) -> Result<i32> {
-    let mut set = a.set;
-    if let Some(s) = a.seed {
-        set.push(format!("run.seed={s}"));
-    }
-    let (config_path, run_dir, resume) = match (&a.resume, &a.config) {
+    let set = a
+        .start
+        .overrides()
+        .map_err(|e| anyhow::anyhow!("fgrl launch: {e}"))?;
+    let (config_path, run_dir, resume) = match (&a.start.resume, &a.start.config) {
         (Some(dir), _) => (crate::train::run_folder_config(dir)?, dir.clone(), true),
         (None, Some(c)) => (c.clone(), PathBuf::new(), false),
         (None, None) => anyhow::bail!("fgrl launch needs CONFIG or --resume RUN_DIR"),
     };
-    if resume && !set.is_empty() {
-        anyhow::bail!(
-            "--set and --seed do not apply to --resume (the run folder keeps its config)"
-        );
-    }
     let (mut plan, cfg) = LaunchPlan::new(&config_path, &set, run_dir, resume, a.run_id)?;
     if !resume {
         plan.run_dir = a
+            .start
             .out
             .unwrap_or_else(|| crate::run_folder::default_dir(&cfg));
     }
-    plan.generations = a.generations;
+    plan.limits = a.start.limits.into();
     plan.quiet = a.quiet;
     let g = &plan.graph;
     let external = match (g.external_seats, &g.external_command) {
@@ -258,7 +239,7 @@ mod tests {
             set: vec!["run.generations=3".into()],
             out: Some("runs/x".into()),
             resume: None,
-            generations: None,
+            limits: LimitArgs::default(),
             quiet: true,
         };
         assert!(matches!(parse("trainer", fresh.to_args()), Role::Trainer(a) if a == fresh));
@@ -267,7 +248,11 @@ mod tests {
             set: vec![],
             out: None,
             resume: Some("runs/x".into()),
-            generations: Some(9),
+            limits: LimitArgs {
+                generations: Some(9),
+                max_env_steps: None,
+                max_train_env_steps: Some(20_000_000),
+            },
             quiet: false,
             ..fresh
         };

@@ -19,6 +19,7 @@ use std::time::{Duration, Instant};
 
 use crate::config::RunConfig;
 use crate::processes::{GraphError, ProcessGraph};
+use crate::train::NewLimits;
 use fgrl_ipc::{check_run_id, cleanup_dead_nodes, remove_run_files, IpcError};
 
 /// How long children get to stop after SIGTERM before SIGKILL.
@@ -92,8 +93,8 @@ pub struct LaunchPlan {
     pub run_dir: PathBuf,
     /// Continue the run in `run_dir`.
     pub resume: bool,
-    /// New generation target on resume.
-    pub generations: Option<u64>,
+    /// New limits on resume.
+    pub limits: NewLimits,
     /// No progress bar in the trainer.
     pub quiet: bool,
     /// The checked process graph.
@@ -135,7 +136,7 @@ impl LaunchPlan {
                 overrides: overrides.to_vec(),
                 run_dir,
                 resume,
-                generations: None,
+                limits: NewLimits::default(),
                 quiet: false,
                 graph,
                 host_worker: None,
@@ -185,7 +186,11 @@ impl LaunchPlan {
                     },
                     out: (!resume).then(|| self.run_dir.clone()),
                     resume: resume.then(|| self.run_dir.clone()),
-                    generations: if resume { self.generations } else { None },
+                    limits: if resume {
+                        self.limits.into()
+                    } else {
+                        Default::default()
+                    },
                     quiet: self.quiet,
                 }
                 .to_args()

@@ -13,7 +13,7 @@ use fgrl_runtime::bench::suite::ClusteringBench;
 use fgrl_runtime::config::RunConfig;
 use fgrl_runtime::exit;
 use fgrl_runtime::metrics::GenerationRecord;
-use fgrl_runtime::train::{eval_run, Experiment, NewLimits};
+use fgrl_runtime::train::{eval_run, Experiment};
 use fgrl_runtime::trajectory::write_trajectory;
 
 #[derive(Parser)]
@@ -50,16 +50,9 @@ enum Command {
     Resume {
         /// Run folder.
         run_dir: PathBuf,
-        /// New generation target (default: the config's).
-        #[arg(long)]
-        generations: Option<u64>,
-        /// New environment-step budget (default: the config's `run.max_env_steps`).
-        #[arg(long)]
-        max_env_steps: Option<u64>,
-        /// New training-step budget, evaluation not counted (default: the
-        /// config's `run.max_train_env_steps`).
-        #[arg(long)]
-        max_train_env_steps: Option<u64>,
+        /// New limits (the run folder's config keeps them).
+        #[command(flatten)]
+        limits: fgrl_runtime::cli::LimitArgs,
         /// No progress bar.
         #[arg(long)]
         quiet: bool,
@@ -408,18 +401,11 @@ fn run_command(command: Command) -> Result<()> {
         } => train_cmd(&config, set, seed, out, quiet),
         Command::Resume {
             run_dir,
-            generations,
-            max_env_steps,
-            max_train_env_steps,
+            limits: new_limits,
             quiet,
         } => {
             let stop = install_ctrl_c()?;
-            let new_limits = NewLimits {
-                generations,
-                max_env_steps,
-                max_train_env_steps,
-            };
-            let mut exp = Experiment::resume_with(&run_dir, new_limits)?;
+            let mut exp = Experiment::resume_with(&run_dir, new_limits.into())?;
             if let Some(key) = exp.limit_reached() {
                 // Say so rather than print "done" for a run that ran nothing.
                 eprintln!(

@@ -115,6 +115,46 @@ fn launch_matches_train_with_one_two_and_three_simulators_side_by_side() {
     }
 }
 
+/// `fgrl launch --resume` takes the limits `fgrl resume` takes: a run
+/// stopped by its environment-step budget continues to a new one, ends with
+/// the figures of a run that never stopped, and its folder keeps the budget.
+#[test]
+fn a_launched_run_resumes_with_a_larger_step_budget() {
+    let tmp = tempfile::tempdir().unwrap();
+    let d = |n: &str| tmp.path().join(n);
+    let o = cmd(
+        "train",
+        &small(3),
+        &["--quiet", "--out", d("train").to_str().unwrap()],
+    )
+    .output()
+    .unwrap();
+    ok(o, "train");
+    // The first generation reaches a budget of one step.
+    let mut budget = small(3);
+    budget.push("run.max_env_steps=1".into());
+    ok(
+        launch(&budget, 1, 4, &d("run")).wait_with_output().unwrap(),
+        "launch",
+    );
+    let rows = std::fs::read_to_string(d("run").join("metrics.csv")).unwrap();
+    assert_eq!(
+        rows.lines().count(),
+        2,
+        "stopped after one generation:\n{rows}"
+    );
+    let o = Command::new(FGRL)
+        .args(["launch", "--quiet", "--resume", d("run").to_str().unwrap()])
+        .args(["--max-env-steps", "100000000"])
+        .stdin(Stdio::null())
+        .output()
+        .unwrap();
+    ok(o, "launch --resume --max-env-steps");
+    assert_eq!(figures(&d("run")), figures(&d("train")));
+    let config = std::fs::read_to_string(d("run").join("config.toml")).unwrap();
+    assert!(config.contains("max_env_steps = 100000000"), "{config}");
+}
+
 #[test]
 fn bad_process_graphs_are_refused_before_anything_starts() {
     let tmp = tempfile::tempdir().unwrap();

@@ -105,6 +105,21 @@ fn missing_and_malformed_configs_and_keys() {
     let n = none.to_str().unwrap();
     expect(&["train", n], &format!("config file {n} does not exist"));
     expect(&["launch", n], &format!("config file {n} does not exist"));
+    // Flags of the other kind of start: limits need --resume, overrides
+    // do not apply to it.
+    let clustering = config("clustering/fgnn.toml");
+    let c = clustering.to_str().unwrap();
+    let e = tmp.path().to_str().unwrap();
+    for cmd in ["launch", "cluster"] {
+        expect(
+            &[cmd, c, "--max-env-steps", "5"],
+            "--generations, --max-env-steps and --max-train-env-steps apply to --resume",
+        );
+        expect(
+            &[cmd, "--resume", e, "--set", "run.generations=5"],
+            "--set and --seed do not apply to --resume",
+        );
+    }
     let sweep = tmp.path().join("sweep.toml");
     let s = sweep.to_str().unwrap();
     expect(&["sweep", s], &format!("sweep file {s} does not exist"));

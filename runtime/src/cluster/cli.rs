@@ -16,7 +16,7 @@ use super::{ClusterConfig, ClusterError};
 use crate::config::RunConfig;
 use crate::exit;
 use crate::launch::{default_run_id, launch, LaunchPlan, WorkerCommand};
-use crate::roles::args::RoleRun;
+use crate::roles::args::{RoleRun, StartArgs};
 use crate::train::{Experiment, TrainError};
 
 /// The file of a cluster run folder that keeps the run id (a restarted
@@ -29,24 +29,9 @@ pub(crate) const LOCAL_RUN_ID_FILE: &str = "local-run-id";
 /// `fgrl cluster`: train with the episodes on worker hosts.
 #[derive(clap::Args, Debug)]
 pub struct ClusterArgs {
-    /// Run config (TOML).
-    #[arg(required_unless_present = "resume")]
-    pub config: Option<PathBuf>,
-    /// Override a config value (repeatable).
-    #[arg(long = "set", value_name = "KEY=VALUE")]
-    pub set: Vec<String>,
-    /// Shorthand for `--set run.seed=N`.
-    #[arg(long)]
-    pub seed: Option<u64>,
-    /// Run folder (default: runs/NAME-TIMESTAMP).
-    #[arg(long)]
-    pub out: Option<PathBuf>,
-    /// Continue the run in this folder (the hosts re-join).
-    #[arg(long, conflicts_with_all = ["config", "out"])]
-    pub resume: Option<PathBuf>,
-    /// New generation target on resume.
-    #[arg(long, requires = "resume")]
-    pub generations: Option<u64>,
+    /// The run (on `--resume` the hosts re-join).
+    #[command(flatten)]
+    pub start: StartArgs,
     /// The run id hosts join (default: from the run name; kept in the run folder).
     #[arg(long, conflicts_with = "resume")]
     pub run_id: Option<String>,
@@ -197,24 +182,25 @@ pub fn cluster_cmd(a: ClusterArgs) -> Result<i32> {
     };
     // A run folder this call made, removed again when the trainer cannot start.
     let mut made = None;
-    let (mut exp, run_id) = match &a.resume {
+    let set = a
+        .start
+        .overrides()
+        .map_err(|e| anyhow::anyhow!("fgrl cluster: {e}"))?;
+    let (mut exp, run_id) = match &a.start.resume {
         Some(dir) => {
-            let exp = Experiment::resume(dir, a.generations)?;
+            let exp = Experiment::resume_with(dir, a.start.limits.into())?;
             let id = std::fs::read_to_string(dir.join(RUN_ID_FILE))
                 .with_context(|| format!("{}: not a `fgrl cluster` run folder", dir.display()))?;
             (exp, id.trim().to_string())
         }
         None => {
-            let mut set = a.set.clone();
-            if let Some(s) = a.seed {
-                set.push(format!("run.seed={s}"));
-            }
-            let path = a.config.as_ref().expect("clap: config or resume");
+            let path = a.start.config.as_ref().expect("clap: config or resume");
             let cfg = RunConfig::load(path, &set)?;
             cluster_config(&cfg)?;
             let id = a.run_id.clone().unwrap_or_else(|| default_run_id(&cfg));
             fgrl_ipc::check_run_id(&id)?;
             let dir = a
+                .start
                 .out
                 .clone()
                 .unwrap_or_else(|| crate::run_folder::default_dir(&cfg));

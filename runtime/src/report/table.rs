@@ -419,18 +419,21 @@ pub fn markdown(header: &[&str], cells: &[Vec<String>]) -> String {
     s
 }
 
+/// A number as a CSV field: plain digits, empty where it is missing (NaN).
+fn csv_number(x: f64) -> String {
+    if x.is_finite() {
+        format!("{x}")
+    } else {
+        String::new()
+    }
+}
+
 /// The same table as CSV (machine-readable: plain numbers, no formatting).
 pub(crate) fn clustering_csv(rows: &[ClusteringRow]) -> String {
     let mut s = String::from(
         "cell,model,beta,n_beta,seeds,solved,solved_at_median,final_success,final_nmi_median,nmi_min,nmi_max,paper_nmi_min,paper_nmi_max,generations,env_steps,machine_hours\n",
     );
-    let n = |x: f64| {
-        if x.is_finite() {
-            format!("{x}")
-        } else {
-            String::new()
-        }
-    };
+    let n = csv_number;
     for r in rows {
         s += &format!(
             "{},\"{}\",{},{},{},{},{},{},{},{},{},{},{},{},{},{}\n",
@@ -460,13 +463,7 @@ pub(crate) fn locomotion_csv(rows: &[LocomotionRow]) -> String {
     let mut s = String::from(
         "cell,agent,model,seeds,final_median,final_max,best_median,best_max,seed_mean_max,paper_max,env_steps,machine_hours\n",
     );
-    let n = |x: f64| {
-        if x.is_finite() {
-            format!("{x}")
-        } else {
-            String::new()
-        }
-    };
+    let n = csv_number;
     for r in rows {
         s += &format!(
             "{},{},\"{}\",{},{},{},{},{},{},{},{},{}\n",

@@ -21,7 +21,7 @@ use crate::config::RunConfig;
 use crate::metrics::GenerationRecord;
 use crate::processes::ProcessGraph;
 use crate::rollout::EpisodeResult;
-use crate::train::{BatchPhase, EpisodeBatch, EpisodeRunner, Experiment, TrainError};
+use crate::train::{BatchPhase, EpisodeBatch, EpisodeRunner, Experiment, NewLimits, TrainError};
 
 /// Runs an [`Experiment`]'s episode batches on the policy and simulator
 /// processes: one `params` sample out, one `returns` sample back per batch.
@@ -489,8 +489,8 @@ pub enum TrainerStart {
     Resume {
         /// Run folder.
         dir: PathBuf,
-        /// New generation target.
-        generations: Option<u64>,
+        /// New limits (`None` keeps the folder's).
+        limits: NewLimits,
     },
 }
 
@@ -506,8 +506,8 @@ pub fn run_trainer(
             let graph = ProcessGraph::from_config(&config)?;
             (Experiment::create(*config, &dir)?, graph)
         }
-        TrainerStart::Resume { dir, generations } => {
-            let exp = Experiment::resume(&dir, generations)?;
+        TrainerStart::Resume { dir, limits } => {
+            let exp = Experiment::resume_with(&dir, limits)?;
             let graph = ProcessGraph::from_config(exp.config())?;
             (exp, graph)
         }
