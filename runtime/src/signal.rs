@@ -1,6 +1,7 @@
 //! Signals to other processes: the one `kill(2)` wrapper of the runtime
 //! (the supervisor stopping its children, the policy killing a hung
-//! simulator, `fgrl bench faults` killing processes on purpose).
+//! simulator, `fgrl bench faults` killing processes on purpose), and
+//! finding a child to send one to.
 
 /// Sends `signal` (e.g. `libc::SIGKILL`) to process `pid`.
 ///
@@ -20,4 +21,23 @@ pub fn kill(pid: u32, signal: libc::c_int) -> std::io::Result<()> {
         return Err(std::io::Error::last_os_error());
     }
     Ok(())
+}
+
+/// The pid of `parent`'s child whose command line holds every one of
+/// `words` as a whole argument (Linux: `/proc/PID/task/PID/children`);
+/// `None` when there is none, e.g. between a child's death and its restart.
+pub fn child_with_args(parent: u32, words: &[&str]) -> Option<u32> {
+    let list = std::fs::read_to_string(format!("/proc/{parent}/task/{parent}/children")).ok()?;
+    list.split_whitespace().find_map(|pid| {
+        let cmd = std::fs::read(format!("/proc/{pid}/cmdline")).ok()?;
+        let args: Vec<String> = cmd
+            .split(|&b| b == 0)
+            .map(|a| String::from_utf8_lossy(a).into_owned())
+            .collect();
+        words
+            .iter()
+            .all(|w| args.iter().any(|a| a == w))
+            .then(|| pid.parse().ok())
+            .flatten()
+    })
 }

@@ -136,19 +136,10 @@ impl Launched {
 
     /// The pid of the launcher's child whose command line holds all of `words`.
     fn child_pid(&self, words: &[&str]) -> u32 {
-        let me = self.child.id();
         let t0 = Instant::now();
         loop {
-            let list = std::fs::read_to_string(format!("/proc/{me}/task/{me}/children")).unwrap();
-            for pid in list.split_whitespace() {
-                let cmd = std::fs::read(format!("/proc/{pid}/cmdline")).unwrap_or_default();
-                let args: Vec<String> = cmd
-                    .split(|&b| b == 0)
-                    .map(|a| String::from_utf8_lossy(a).into_owned())
-                    .collect();
-                if words.iter().all(|w| args.iter().any(|a| a == w)) {
-                    return pid.parse().unwrap();
-                }
+            if let Some(pid) = fgrl_runtime::signal::child_with_args(self.child.id(), words) {
+                return pid;
             }
             assert!(t0.elapsed() < Duration::from_secs(30), "no child {words:?}");
             std::thread::sleep(Duration::from_millis(10));
@@ -157,8 +148,8 @@ impl Launched {
 
     fn signal(&self, words: &[&str], sig: i32) -> u32 {
         let pid = self.child_pid(words);
-        // SAFETY: kill(2) on a child process of the launcher this test started.
-        assert_eq!(unsafe { libc::kill(pid as i32, sig) }, 0);
+        // A child process of the launcher this test started.
+        fgrl_runtime::signal::kill(pid, sig).unwrap();
         pid
     }
 

@@ -83,26 +83,13 @@ fn chaos_sim(config: &Path, run_id: &str, clean: bool, err: &Path) -> anyhow::Re
 }
 
 /// Pid of the launcher's child whose command line holds every word.
-fn pid_of(launcher: u32, words: &[&str]) -> Option<i32> {
-    let list =
-        std::fs::read_to_string(format!("/proc/{launcher}/task/{launcher}/children")).ok()?;
-    list.split_whitespace().find_map(|pid| {
-        let cmd = std::fs::read(format!("/proc/{pid}/cmdline")).ok()?;
-        let args: Vec<String> = cmd
-            .split(|&b| b == 0)
-            .map(|a| String::from_utf8_lossy(a).into_owned())
-            .collect();
-        words
-            .iter()
-            .all(|w| args.iter().any(|a| a == w))
-            .then(|| pid.parse().ok())
-            .flatten()
-    })
+fn pid_of(launcher: u32, words: &[&str]) -> Option<u32> {
+    crate::signal::child_with_args(launcher, words)
 }
 
 /// Signals a child of the launcher this bench started.
-fn signal(pid: i32, sig: libc::c_int) -> bool {
-    u32::try_from(pid).is_ok_and(|pid| crate::signal::kill(pid, sig).is_ok())
+fn signal(pid: u32, sig: libc::c_int) -> bool {
+    crate::signal::kill(pid, sig).is_ok()
 }
 
 fn count(path: &Path, needle: &str) -> usize {

@@ -76,20 +76,7 @@ impl Watched {
     }
 
     fn pid_of(&self, words: &[&str]) -> Option<u32> {
-        let me = self.child.id();
-        let list = std::fs::read_to_string(format!("/proc/{me}/task/{me}/children")).ok()?;
-        list.split_whitespace().find_map(|pid| {
-            let cmd = std::fs::read(format!("/proc/{pid}/cmdline")).ok()?;
-            let args: Vec<String> = cmd
-                .split(|&b| b == 0)
-                .map(|a| String::from_utf8_lossy(a).into_owned())
-                .collect();
-            words
-                .iter()
-                .all(|w| args.iter().any(|a| a == w))
-                .then(|| pid.parse().ok())
-                .flatten()
-        })
+        crate::signal::child_with_args(self.child.id(), words)
     }
 
     fn kill(&self, words: &[&str]) -> anyhow::Result<()> {
