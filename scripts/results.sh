@@ -46,6 +46,9 @@ declare -A dest=(
     [probe-cheetah-goal-columns]=results/mujoco/probe-cheetah-goal-columns
     [probe-cheetah-goal-scale]=results/mujoco/probe-cheetah-goal-scale
     [probe-n10-budget]=results/clustering/probe-n10-budget
+    [probe-b6-episodes]=results/clustering/probe-b6-episodes
+    [probe-b4-budget]=results/clustering/probe-b4-budget
+    [walker-comparison-budget]=results/mujoco/walker-comparison-budget
 )
 names=("$@")
 [ ${#names[@]} -gt 0 ] || names=("${!dest[@]}")
