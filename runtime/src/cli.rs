@@ -146,7 +146,7 @@ pub fn launch_cmd(a: LaunchArgs) -> Result<i32> {
             .out
             .unwrap_or_else(|| crate::run_folder::default_dir(&cfg));
     }
-    plan.limits = a.start.limits.into();
+    plan.limits = a.start.limits;
     plan.quiet = a.quiet;
     let g = &plan.graph;
     let external = match (g.external_seats, &g.external_command) {

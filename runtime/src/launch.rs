@@ -19,7 +19,7 @@ use std::time::{Duration, Instant};
 
 use crate::config::RunConfig;
 use crate::processes::{GraphError, ProcessGraph};
-use crate::train::NewLimits;
+use crate::roles::args::LimitArgs;
 use fgrl_ipc::{check_run_id, cleanup_dead_nodes, remove_run_files, IpcError};
 
 /// How long children get to stop after SIGTERM before SIGKILL.
@@ -93,8 +93,8 @@ pub struct LaunchPlan {
     pub run_dir: PathBuf,
     /// Continue the run in `run_dir`.
     pub resume: bool,
-    /// New limits on resume.
-    pub limits: NewLimits,
+    /// New limits on resume (the trainer's flags).
+    pub limits: LimitArgs,
     /// No progress bar in the trainer.
     pub quiet: bool,
     /// The checked process graph.
@@ -136,7 +136,7 @@ impl LaunchPlan {
                 overrides: overrides.to_vec(),
                 run_dir,
                 resume,
-                limits: NewLimits::default(),
+                limits: LimitArgs::default(),
                 quiet: false,
                 graph,
                 host_worker: None,
@@ -187,9 +187,9 @@ impl LaunchPlan {
                     out: (!resume).then(|| self.run_dir.clone()),
                     resume: resume.then(|| self.run_dir.clone()),
                     limits: if resume {
-                        self.limits.into()
+                        self.limits
                     } else {
-                        Default::default()
+                        LimitArgs::default()
                     },
                     quiet: self.quiet,
                 }

@@ -33,6 +33,7 @@ use super::suite::{BenchLog, ClusteringBench};
 use crate::config::RunConfig;
 use crate::metrics::without_timing;
 use crate::rollout::EnvPrototype;
+use crate::signal::child_with_args;
 use fgrl_ipc::agent::AgentDecl;
 use fgrl_ipc::client::{serve, ClientOptions};
 use fgrl_ipc::profiler::Profiler;
@@ -80,11 +81,6 @@ fn chaos_sim(config: &Path, run_id: &str, clean: bool, err: &Path) -> anyhow::Re
         .stdout(Stdio::null())
         .stderr(File::create(err)?)
         .spawn()?)
-}
-
-/// Pid of the launcher's child whose command line holds every word.
-fn pid_of(launcher: u32, words: &[&str]) -> Option<u32> {
-    crate::signal::child_with_args(launcher, words)
 }
 
 /// Signals a child of the launcher this bench started.
@@ -253,9 +249,9 @@ fn inject_faults(
         let k = rng.random_range(0..kinds.len());
         let sim = rng.random_range(0..2usize).to_string();
         let pid = match k {
-            0 | 3 => pid_of(run.id(), &["sim", "--index", &sim, "--managed"]),
-            1 | 4 => pid_of(run.id(), &["policy"]),
-            _ => pid_of(run.id(), &["trainer"]),
+            0 | 3 => child_with_args(run.id(), &["sim", "--index", &sim, "--managed"]),
+            1 | 4 => child_with_args(run.id(), &["policy"]),
+            _ => child_with_args(run.id(), &["trainer"]),
         };
         let Some(pid) = pid else {
             continue; // between a death and its restart

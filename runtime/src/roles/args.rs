@@ -60,16 +60,6 @@ impl From<LimitArgs> for NewLimits {
     }
 }
 
-impl From<NewLimits> for LimitArgs {
-    fn from(l: NewLimits) -> Self {
-        LimitArgs {
-            generations: l.generations,
-            max_env_steps: l.max_env_steps,
-            max_train_env_steps: l.max_train_env_steps,
-        }
-    }
-}
-
 /// What `fgrl launch` and `fgrl cluster` share: a new run from a config,
 /// or `--resume` of a run folder with new limits.
 #[derive(clap::Args, Debug, Clone, Default, PartialEq)]
