@@ -28,7 +28,8 @@ pub enum OptimizationMode {
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "kebab-case")]
 pub enum InitialMean {
-    /// Uniform in [-1, 1] per coordinate (the reference code).
+    /// Uniform in [-r, r] per coordinate, r = [`OptimizerConfig::initial_range`]
+    /// (the reference code: r = 1).
     #[default]
     Uniform,
     /// All zeros.
@@ -70,6 +71,11 @@ pub struct OptimizerConfig {
     /// Initial mean.
     #[serde(default)]
     pub initial_mean: InitialMean,
+    /// Half-width r of the uniform initial mean. At the reference's r = 1 the
+    /// weight-shared networks start deep in the chaotic regime of random tanh
+    /// networks, where a candidate acts like an unrelated policy.
+    #[serde(default = "default_initial_range")]
+    pub initial_range: f64,
 }
 
 fn default_population() -> usize {
@@ -81,6 +87,9 @@ fn default_sigma0() -> f64 {
 fn default_l2() -> f64 {
     0.01
 }
+fn default_initial_range() -> f64 {
+    1.0
+}
 
 impl Default for OptimizerConfig {
     fn default() -> Self {
@@ -91,6 +100,7 @@ impl Default for OptimizerConfig {
             mode: OptimizationMode::default(),
             l2_decay: default_l2(),
             initial_mean: InitialMean::default(),
+            initial_range: default_initial_range(),
         }
     }
 }
@@ -109,6 +119,9 @@ pub enum TrainerError {
     /// Returns do not fit the generation.
     #[error("returns: {0}")]
     Returns(String),
+    /// The configuration cannot be used.
+    #[error("{0}")]
+    Config(String),
     /// A saved state does not fit the model.
     #[error("trainer state: {0}")]
     State(String),
@@ -161,13 +174,19 @@ impl PopulationTrainer {
             OptimizationMode::PerLevel => level_sizes.clone(),
             OptimizationMode::Joint => vec![level_sizes.iter().sum()],
         };
+        let r = config.initial_range;
+        if !(r.is_finite() && r > 0.0) {
+            return Err(TrainerError::Config(format!(
+                "optimizer.initial_range must be a positive number, got {r}"
+            )));
+        }
         let mut optimizers = Vec::new();
         for (l, &dim) in dims.iter().enumerate() {
             let s = seed.wrapping_add(l as u64);
             // The initial mean has its own stream so that it does not shift the sampling stream.
             let mut rng = ChaCha8Rng::seed_from_u64(s ^ 0x6d65_616e_5f69_6e69);
             let mean0: Vec<f64> = match config.initial_mean {
-                InitialMean::Uniform => (0..dim).map(|_| rng.random_range(-1.0..1.0)).collect(),
+                InitialMean::Uniform => (0..dim).map(|_| r * rng.random_range(-1.0..1.0)).collect(),
                 InitialMean::Zeros => vec![0.0; dim],
             };
             let cfg = CmaConfig {
@@ -459,6 +478,30 @@ mod tests {
                 assert_eq!(r.means(), means);
                 t.tell(&g, &quad_returns(&g)).unwrap();
             }
+        }
+    }
+
+    #[test]
+    fn the_initial_range_scales_the_uniform_mean() {
+        let wide = PopulationTrainer::new(OptimizerConfig::default(), vec![50, 20], 3).unwrap();
+        let cfg = OptimizerConfig {
+            initial_range: 0.1,
+            ..Default::default()
+        };
+        let narrow = PopulationTrainer::new(cfg.clone(), vec![50, 20], 3).unwrap();
+        for (w, n) in wide.means().iter().zip(narrow.means()) {
+            assert!(w.iter().any(|v| v.abs() > 0.5));
+            for (a, b) in w.iter().zip(&n) {
+                assert!((a * 0.1 - b).abs() < 1e-6, "{a} {b}");
+            }
+        }
+        for r in [0.0, -1.0, f64::NAN] {
+            let bad = OptimizerConfig {
+                initial_range: r,
+                ..cfg.clone()
+            };
+            let msg = PopulationTrainer::new(bad, vec![5], 0).unwrap_err().to_string();
+            assert!(msg.contains("optimizer.initial_range"), "{msg}");
         }
     }
 
