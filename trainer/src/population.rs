@@ -500,7 +500,9 @@ mod tests {
                 initial_range: r,
                 ..cfg.clone()
             };
-            let msg = PopulationTrainer::new(bad, vec![5], 0).unwrap_err().to_string();
+            let msg = PopulationTrainer::new(bad, vec![5], 0)
+                .unwrap_err()
+                .to_string();
             assert!(msg.contains("optimizer.initial_range"), "{msg}");
         }
     }
