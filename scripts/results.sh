@@ -49,6 +49,8 @@ declare -A dest=(
     [probe-n10-budget]=results/clustering/probe-n10-budget
     [probe-b6-episodes]=results/clustering/probe-b6-episodes
     [probe-b4-budget]=results/clustering/probe-b4-budget
+    [probe-b6-fds-budget]=results/clustering/probe-b6-fds-budget
+    [probe-n40-budget]=results/clustering/probe-n40-budget
     [walker-comparison-budget]=results/mujoco/walker-comparison-budget
 )
 names=("$@")
