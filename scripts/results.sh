@@ -36,6 +36,7 @@ declare -A dest=(
     [probe-walker-small-sigma]=results/mujoco/probe-walker-small-sigma
     [probe-walker-optimizer]=results/mujoco/probe-walker-optimizer
     [probe-walker-initial-mean]=results/mujoco/probe-walker-initial-mean
+    [probe-walker-rounds]=results/mujoco/probe-walker-rounds
     [probe-humanoid-plateau]=results/mujoco/probe-humanoid-plateau
     [probe-velocity-scale]=results/mujoco/probe-velocity-scale
     [humanoid-vel]=results/mujoco/humanoid-vel

@@ -71,9 +71,10 @@ pub struct OptimizerConfig {
     /// Initial mean.
     #[serde(default)]
     pub initial_mean: InitialMean,
-    /// Half-width r of the uniform initial mean. At the reference's r = 1 the
-    /// weight-shared networks start deep in the chaotic regime of random tanh
-    /// networks, where a candidate acts like an unrelated policy.
+    /// Half-width r of the uniform initial mean (the reference: 1, where the
+    /// message-passing models start in the chaotic regime of random tanh
+    /// networks). A smaller r starts nearer the ordered regime; on Walker
+    /// that did not raise the return.
     #[serde(default = "default_initial_range")]
     pub initial_range: f64,
 }
