@@ -342,9 +342,7 @@ impl RunConfig {
         if !(self.optimizer.sigma0 > 0.0 && self.optimizer.sigma0.is_finite()) {
             return Err("optimizer.sigma0 must be a positive number".into());
         }
-        if !(self.optimizer.initial_range > 0.0 && self.optimizer.initial_range.is_finite()) {
-            return Err("optimizer.initial_range must be a positive number".into());
-        }
+        self.optimizer.validate().map_err(|e| e.to_string())?;
         if self.model.kind.is_feudal() {
             match &self.hierarchy {
                 HierarchyConfig::None => {

@@ -92,6 +92,20 @@ fn default_initial_range() -> f64 {
     1.0
 }
 
+impl OptimizerConfig {
+    /// Checks what [`CmaConfig`] does not: the initial mean's range. The
+    /// runtime's config check calls it too, so the rule is written once.
+    pub fn validate(&self) -> Result<(), TrainerError> {
+        let r = self.initial_range;
+        if !(r.is_finite() && r > 0.0) {
+            return Err(TrainerError::Config(format!(
+                "optimizer.initial_range must be a positive number, got {r}"
+            )));
+        }
+        Ok(())
+    }
+}
+
 impl Default for OptimizerConfig {
     fn default() -> Self {
         OptimizerConfig {
@@ -175,12 +189,8 @@ impl PopulationTrainer {
             OptimizationMode::PerLevel => level_sizes.clone(),
             OptimizationMode::Joint => vec![level_sizes.iter().sum()],
         };
+        config.validate()?;
         let r = config.initial_range;
-        if !(r.is_finite() && r > 0.0) {
-            return Err(TrainerError::Config(format!(
-                "optimizer.initial_range must be a positive number, got {r}"
-            )));
-        }
         let mut optimizers = Vec::new();
         for (l, &dim) in dims.iter().enumerate() {
             let s = seed.wrapping_add(l as u64);
