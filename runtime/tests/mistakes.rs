@@ -144,6 +144,17 @@ fn missing_and_malformed_configs_and_keys() {
         &["train", c, "--set", "optimizer.initial_range=0", "--out", o],
         "optimizer.initial_range must be a positive number",
     );
+    expect(
+        &[
+            "train",
+            c,
+            "--set",
+            "optimizer.restart_tolerance=-0.5",
+            "--out",
+            o,
+        ],
+        "optimizer.restart_tolerance must be a number of at least 0",
+    );
     let text = std::fs::read_to_string(&clustering).unwrap();
     let bad_key = tmp.path().join("bad-key.toml");
     std::fs::write(&bad_key, text.replacen("[run]", "[run]\nbogus = 1", 1)).unwrap();

@@ -5,6 +5,13 @@
 //! `k` of level 1, ...): levels are paired by index and all update every
 //! generation. The fitness told to level `l` is its own return minus
 //! `l2_decay × mean(θ_l²)`; the joint optimiser is told the top level's return.
+//!
+//! Off the paper, a run can restart its search when the top level stops
+//! improving ([`OptimizerConfig::restart_patience`]): every optimiser starts
+//! again from a fresh initial mean with σ0 and the initial covariance, as
+//! IPOP-CMA-ES does (without its population growth). Where a run starts
+//! decides whether it solves the larger clustering cells; a restart is a new
+//! start within the same budget.
 
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -77,6 +84,19 @@ pub struct OptimizerConfig {
     /// that did not raise the return.
     #[serde(default = "default_initial_range")]
     pub initial_range: f64,
+    /// Restart the search after this many generations in which the top
+    /// level's mean fitness has not beaten its best since the last (re)start
+    /// by more than [`restart_tolerance`](Self::restart_tolerance); 0: never
+    /// (the paper).
+    #[serde(default)]
+    pub restart_patience: u64,
+    /// Least gain in the top level's mean fitness that counts as progress.
+    #[serde(default)]
+    pub restart_tolerance: f64,
+    /// No more restarts once the top level's mean fitness has reached this
+    /// (the task is being solved); absent: no such bound.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub restart_target: Option<f64>,
 }
 
 fn default_population() -> usize {
@@ -102,6 +122,17 @@ impl OptimizerConfig {
                 "optimizer.initial_range must be a positive number, got {r}"
             )));
         }
+        let tol = self.restart_tolerance;
+        if !(tol.is_finite() && tol >= 0.0) {
+            return Err(TrainerError::Config(format!(
+                "optimizer.restart_tolerance must be a number of at least 0, got {tol}"
+            )));
+        }
+        if let Some(t) = self.restart_target.filter(|t| !t.is_finite()) {
+            return Err(TrainerError::Config(format!(
+                "optimizer.restart_target must be a finite number, got {t}"
+            )));
+        }
         Ok(())
     }
 }
@@ -116,6 +147,9 @@ impl Default for OptimizerConfig {
             l2_decay: default_l2(),
             initial_mean: InitialMean::default(),
             initial_range: default_initial_range(),
+            restart_patience: 0,
+            restart_tolerance: 0.0,
+            restart_target: None,
         }
     }
 }
@@ -162,6 +196,46 @@ pub struct TrainerState {
     pub generation: u64,
     /// One state per optimiser.
     pub optimizers: Vec<CmaState>,
+    /// The run's seed (absent from checkpoints written before restarts).
+    #[serde(default)]
+    pub seed: Option<u64>,
+    /// Restart bookkeeping (absent from checkpoints written before restarts:
+    /// no restart yet).
+    #[serde(default)]
+    pub restart: RestartState,
+}
+
+/// Where the search stands against [`OptimizerConfig::restart_patience`].
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct RestartState {
+    /// Restarts so far.
+    pub restarts: u32,
+    /// Best mean top-level fitness of a generation since the last (re)start.
+    pub best_mean: Option<f64>,
+    /// Generations since `best_mean` last improved by more than the tolerance.
+    pub stalled: u64,
+    /// Whether the mean fitness has reached `restart_target`.
+    pub target_reached: bool,
+}
+
+impl RestartState {
+    /// Takes a generation's mean top-level fitness; true when the search
+    /// should start again.
+    fn observe(&mut self, mean: f64, config: &OptimizerConfig) -> bool {
+        if config.restart_target.is_some_and(|t| mean >= t) {
+            self.target_reached = true;
+        }
+        match self.best_mean {
+            Some(b) if mean <= b + config.restart_tolerance => self.stalled += 1,
+            _ => {
+                self.best_mean = Some(mean);
+                self.stalled = 0;
+            }
+        }
+        config.restart_patience > 0
+            && self.stalled >= config.restart_patience
+            && !self.target_reached
+    }
 }
 
 /// One CMA-ES per level (or one joint), ask/tell over per-level f32 vectors.
@@ -171,6 +245,8 @@ pub struct PopulationTrainer {
     level_sizes: Vec<usize>,
     optimizers: Vec<CmaEs>,
     generation: u64,
+    seed: u64,
+    restart: RestartState,
 }
 
 impl PopulationTrainer {
@@ -180,42 +256,15 @@ impl PopulationTrainer {
         level_sizes: Vec<usize>,
         seed: u64,
     ) -> Result<Self, TrainerError> {
-        let model = match config.covariance {
-            Covariance::Separable => CovarianceModel::Separable,
-            Covariance::Full => CovarianceModel::Full,
-            Covariance::Isotropic => CovarianceModel::Isotropic,
-        };
-        let dims: Vec<usize> = match config.mode {
-            OptimizationMode::PerLevel => level_sizes.clone(),
-            OptimizationMode::Joint => vec![level_sizes.iter().sum()],
-        };
         config.validate()?;
-        let r = config.initial_range;
-        let mut optimizers = Vec::new();
-        for (l, &dim) in dims.iter().enumerate() {
-            let s = seed.wrapping_add(l as u64);
-            // The initial mean has its own stream so that it does not shift the sampling stream.
-            let mut rng = ChaCha8Rng::seed_from_u64(s ^ 0x6d65_616e_5f69_6e69);
-            let mean0: Vec<f64> = match config.initial_mean {
-                InitialMean::Uniform => (0..dim).map(|_| r * rng.random_range(-1.0..1.0)).collect(),
-                InitialMean::Zeros => vec![0.0; dim],
-            };
-            let cfg = CmaConfig {
-                dim,
-                population: config.population,
-                sigma0: config.sigma0,
-                model,
-                seed: s,
-            };
-            optimizers.push(
-                CmaEs::new(cfg, mean0).map_err(|cause| TrainerError::Cma { level: l, cause })?,
-            );
-        }
+        let optimizers = fresh_optimizers(&config, &level_sizes, seed, 0)?;
         Ok(PopulationTrainer {
             config,
             level_sizes,
             optimizers,
             generation: 0,
+            seed,
+            restart: RestartState::default(),
         })
     }
 
@@ -235,11 +284,16 @@ impl PopulationTrainer {
                 CmaEs::from_state(s).map_err(|cause| TrainerError::Cma { level: l, cause })
             })
             .collect::<Result<Vec<_>, _>>()?;
+        // Checkpoints from before restarts have no seed and never restarted,
+        // so level 0's optimiser still has the run's seed.
+        let seed = state.seed.unwrap_or_else(|| optimizers[0].config().seed);
         Ok(PopulationTrainer {
             config: state.config,
             level_sizes: state.level_sizes,
             optimizers,
             generation: state.generation,
+            seed,
+            restart: state.restart,
         })
     }
 
@@ -250,6 +304,8 @@ impl PopulationTrainer {
             level_sizes: self.level_sizes.clone(),
             generation: self.generation,
             optimizers: self.optimizers.iter().map(|o| o.state()).collect(),
+            seed: Some(self.seed),
+            restart: self.restart.clone(),
         }
     }
 
@@ -260,6 +316,10 @@ impl PopulationTrainer {
     /// Completed generations.
     pub fn generation(&self) -> u64 {
         self.generation
+    }
+    /// Restarts of the search so far ([`OptimizerConfig::restart_patience`]).
+    pub fn restarts(&self) -> u32 {
+        self.restart.restarts
     }
     /// Population size.
     pub fn population(&self) -> usize {
@@ -352,6 +412,18 @@ impl PopulationTrainer {
             }
         }
         self.generation += 1;
+        let top = all.last().expect("at least one optimiser");
+        if self
+            .restart
+            .observe(top.iter().sum::<f64>() / lambda as f64, &self.config)
+        {
+            let count = self.restart.restarts + 1;
+            self.optimizers = fresh_optimizers(&self.config, &self.level_sizes, self.seed, count)?;
+            self.restart = RestartState {
+                restarts: count,
+                ..RestartState::default()
+            };
+        }
         Ok(all)
     }
 
@@ -391,6 +463,50 @@ impl PopulationTrainer {
             OptimizationMode::Joint => vec![self.optimizers[0].sigma(); self.level_sizes.len()],
         }
     }
+}
+
+/// The optimisers of (re)start `restart` (0: the run's first): level `l`
+/// of the first start uses seed `seed + l`, later starts a seed mixed from
+/// it and the restart's index.
+fn fresh_optimizers(
+    config: &OptimizerConfig,
+    level_sizes: &[usize],
+    seed: u64,
+    restart: u32,
+) -> Result<Vec<CmaEs>, TrainerError> {
+    let model = match config.covariance {
+        Covariance::Separable => CovarianceModel::Separable,
+        Covariance::Full => CovarianceModel::Full,
+        Covariance::Isotropic => CovarianceModel::Isotropic,
+    };
+    let dims: Vec<usize> = match config.mode {
+        OptimizationMode::PerLevel => level_sizes.to_vec(),
+        OptimizationMode::Joint => vec![level_sizes.iter().sum()],
+    };
+    let r = config.initial_range;
+    let mut optimizers = Vec::new();
+    for (l, &dim) in dims.iter().enumerate() {
+        let mut s = seed.wrapping_add(l as u64);
+        if restart > 0 {
+            s ^= u64::from(restart).wrapping_mul(0x9e37_79b9_7f4a_7c15);
+        }
+        // The initial mean has its own stream so that it does not shift the sampling stream.
+        let mut rng = ChaCha8Rng::seed_from_u64(s ^ 0x6d65_616e_5f69_6e69);
+        let mean0: Vec<f64> = match config.initial_mean {
+            InitialMean::Uniform => (0..dim).map(|_| r * rng.random_range(-1.0..1.0)).collect(),
+            InitialMean::Zeros => vec![0.0; dim],
+        };
+        let cfg = CmaConfig {
+            dim,
+            population: config.population,
+            sigma0: config.sigma0,
+            model,
+            seed: s,
+        };
+        optimizers
+            .push(CmaEs::new(cfg, mean0).map_err(|cause| TrainerError::Cma { level: l, cause })?);
+    }
+    Ok(optimizers)
 }
 
 pub(crate) fn split(x: &[f64], sizes: &[usize]) -> Vec<Vec<f32>> {
@@ -515,6 +631,111 @@ mod tests {
                 .unwrap_err()
                 .to_string();
             assert!(msg.contains("optimizer.initial_range"), "{msg}");
+        }
+    }
+
+    /// Every candidate's return is `value` at every level: no progress.
+    fn flat_returns(g: &Generation, value: f64) -> Vec<Vec<f64>> {
+        g.candidates.iter().map(|c| vec![value; c.len()]).collect()
+    }
+
+    #[test]
+    fn a_stalled_search_restarts_from_a_fresh_mean_and_resumes_exactly() {
+        for mode in [OptimizationMode::PerLevel, OptimizationMode::Joint] {
+            let cfg = OptimizerConfig {
+                population: 8,
+                sigma0: 0.2,
+                mode,
+                l2_decay: 0.0,
+                restart_patience: 3,
+                restart_tolerance: 0.1,
+                ..Default::default()
+            };
+            let mut t = PopulationTrainer::new(cfg.clone(), vec![4, 3], 7).unwrap();
+            let first = t.means();
+            // Gains of 0.03 a generation stay under the tolerance: stalled.
+            let mut copy = None;
+            for gen in 0..4 {
+                let g = t.ask();
+                t.tell(&g, &flat_returns(&g, 0.03 * gen as f64)).unwrap();
+                assert_eq!(
+                    t.restarts(),
+                    u32::from(gen == 3),
+                    "{mode:?} generation {gen}"
+                );
+                if gen == 1 {
+                    copy = Some(PopulationTrainer::from_state(t.state(), &[4, 3]).unwrap());
+                }
+            }
+            let second = t.means();
+            assert_ne!(first, second);
+            assert!(t.sigmas().iter().all(|&s| s == 0.2), "{:?}", t.sigmas());
+            for m in &second {
+                assert!(m.iter().all(|v| v.abs() <= 1.0));
+            }
+            // The same run resumed before the restart makes the same restart.
+            let mut b = copy.unwrap();
+            for gen in 2..4 {
+                let g = b.ask();
+                b.tell(&g, &flat_returns(&g, 0.03 * gen as f64)).unwrap();
+            }
+            assert_eq!(b.restarts(), 1);
+            assert_eq!(b.means(), second);
+            assert_eq!(b.ask(), t.ask());
+            // Progress above the tolerance keeps the search going.
+            let mut c = PopulationTrainer::new(cfg, vec![4, 3], 7).unwrap();
+            for gen in 0..10 {
+                let g = c.ask();
+                c.tell(&g, &flat_returns(&g, 0.2 * gen as f64)).unwrap();
+            }
+            assert_eq!(c.restarts(), 0);
+        }
+    }
+
+    #[test]
+    fn no_restart_once_the_target_is_reached_or_when_off() {
+        let cfg = OptimizerConfig {
+            population: 8,
+            restart_patience: 2,
+            restart_target: Some(1.0),
+            ..Default::default()
+        };
+        let mut t = PopulationTrainer::new(cfg.clone(), vec![3], 1).unwrap();
+        for value in [2.0, 0.0, 0.0, 0.0, 0.0] {
+            let g = t.ask();
+            t.tell(&g, &flat_returns(&g, value)).unwrap();
+        }
+        assert_eq!(t.restarts(), 0);
+        let off = OptimizerConfig {
+            restart_patience: 0,
+            ..cfg.clone()
+        };
+        let mut t = PopulationTrainer::new(off, vec![3], 1).unwrap();
+        for _ in 0..6 {
+            let g = t.ask();
+            t.tell(&g, &flat_returns(&g, 0.0)).unwrap();
+        }
+        assert_eq!(t.restarts(), 0);
+        for (bad, key) in [
+            (
+                OptimizerConfig {
+                    restart_tolerance: -1.0,
+                    ..cfg.clone()
+                },
+                "optimizer.restart_tolerance",
+            ),
+            (
+                OptimizerConfig {
+                    restart_target: Some(f64::INFINITY),
+                    ..cfg.clone()
+                },
+                "optimizer.restart_target",
+            ),
+        ] {
+            let msg = PopulationTrainer::new(bad, vec![3], 0)
+                .unwrap_err()
+                .to_string();
+            assert!(msg.contains(key), "{msg}");
         }
     }
 

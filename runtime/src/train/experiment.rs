@@ -423,7 +423,16 @@ impl Experiment {
         let t2 = Instant::now();
         // What each optimiser was told is the one fitness rule; one joint
         // optimiser (`optimizer.mode = "joint"`) stands for every level.
+        let restarts = self.trainer.restarts();
         let told = self.trainer.tell(&generation, &returns)?;
+        if self.trainer.restarts() > restarts {
+            tracing::info!(
+                generation = generation.index,
+                restarts = self.trainer.restarts(),
+                "fgrl: the search restarts from a fresh mean (the top level's mean fitness gained no more than optimizer.restart_tolerance in {} generations)",
+                self.config.optimizer.restart_patience
+            );
+        }
         let fitness: Vec<Vec<f64>> = (0..self.policy.num_levels())
             .map(|l| told[l.min(told.len() - 1)].clone())
             .collect();
