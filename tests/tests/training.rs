@@ -43,15 +43,33 @@ fn same_seed_gives_the_same_metrics_twice() {
 
 #[test]
 fn interrupted_run_resumes_without_losing_or_repeating_a_generation() {
-    for model in ["fgnn", "gnn"] {
+    // With a restart every second generation (nothing counts as progress),
+    // the cut falls between a restart's generations.
+    let restarts = [
+        "optimizer.restart_patience=1",
+        "optimizer.restart_tolerance=1e9",
+    ];
+    for (model, extra) in [("fgnn", &[][..]), ("gnn", &[]), ("fgnn", &restarts)] {
         let cfg = format!("configs/clustering/{model}.toml");
+        let overrides = [SMALL, extra].concat();
         let whole = tempfile::tempdir().unwrap();
-        let mut exp = Experiment::create(common::config(&cfg, SMALL), whole.path()).unwrap();
+        let mut exp = Experiment::create(common::config(&cfg, &overrides), whole.path()).unwrap();
         exp.run(&AtomicBool::new(false), |_| {}).unwrap();
+        if !extra.is_empty() {
+            let text = std::fs::read_to_string(whole.path().join(files::METRICS)).unwrap();
+            let mut lines = text.lines();
+            let header: Vec<&str> = lines.next().unwrap().split(',').collect();
+            let col = header.iter().position(|&h| h == "sigma_l0").unwrap();
+            let sigma0 = common::config(&cfg, &overrides).optimizer.sigma0;
+            let reset: Vec<bool> = lines
+                .map(|l| l.split(',').nth(col).unwrap().parse::<f64>().unwrap() == sigma0)
+                .collect();
+            assert_eq!(reset, [false, true, false, true, false, true], "{text}");
+        }
 
         let cut = tempfile::tempdir().unwrap();
         let stop = AtomicBool::new(false);
-        let mut exp = Experiment::create(common::config(&cfg, SMALL), cut.path()).unwrap();
+        let mut exp = Experiment::create(common::config(&cfg, &overrides), cut.path()).unwrap();
         let finished = exp
             .run(&stop, |r| {
                 if r.generation == 2 {
