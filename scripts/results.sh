@@ -52,6 +52,8 @@ declare -A dest=(
     [probe-b4-budget]=results/clustering/probe-b4-budget
     [probe-b6-fds-budget]=results/clustering/probe-b6-fds-budget
     [probe-n40-budget]=results/clustering/probe-n40-budget
+    [probe-b6-restarts]=results/clustering/probe-b6-restarts
+    [probe-b4-restarts]=results/clustering/probe-b4-restarts
     [walker-comparison-budget]=results/mujoco/walker-comparison-budget
 )
 names=("$@")
