@@ -11,7 +11,8 @@
 //! again from a fresh initial mean with σ0 and the initial covariance, as
 //! IPOP-CMA-ES does (without its population growth). Where a run starts
 //! decides whether it solves the larger clustering cells; a restart is a new
-//! start within the same budget.
+//! start within the same budget. On FGNN (6, 10) one start in eleven solved
+//! (`results/clustering/probe-b6-restarts/`): a small gain, not a fix.
 
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
