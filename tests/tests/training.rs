@@ -56,15 +56,13 @@ fn interrupted_run_resumes_without_losing_or_repeating_a_generation() {
         let mut exp = Experiment::create(common::config(&cfg, &overrides), whole.path()).unwrap();
         exp.run(&AtomicBool::new(false), |_| {}).unwrap();
         if !extra.is_empty() {
-            let text = std::fs::read_to_string(whole.path().join(files::METRICS)).unwrap();
-            let mut lines = text.lines();
-            let header: Vec<&str> = lines.next().unwrap().split(',').collect();
-            let col = header.iter().position(|&h| h == "sigma_l0").unwrap();
+            let table =
+                fgrl_runtime::metrics::MetricsTable::read(&whole.path().join(files::METRICS))
+                    .unwrap();
             let sigma0 = common::config(&cfg, &overrides).optimizer.sigma0;
-            let reset: Vec<bool> = lines
-                .map(|l| l.split(',').nth(col).unwrap().parse::<f64>().unwrap() == sigma0)
-                .collect();
-            assert_eq!(reset, [false, true, false, true, false, true], "{text}");
+            let sigmas = table.column("sigma_l0").unwrap();
+            let reset: Vec<bool> = sigmas.iter().map(|&s| s == sigma0).collect();
+            assert_eq!(reset, [false, true, false, true, false, true], "{sigmas:?}");
         }
 
         let cut = tempfile::tempdir().unwrap();
