@@ -103,10 +103,32 @@ fn walker_launch_trains_like_train_and_profiles_every_hop() {
         assert!(e["ts"].as_f64().unwrap() >= 0.0 && e["dur"].as_f64().unwrap() >= 0.0);
         assert!(e["pid"].is_u64() && e["tid"].is_u64() && e["name"].is_string());
     }
+    // One pid per process: every process with events in the window shows
+    // under its own pid, no two share one. A simulator may have no event:
+    // the window is generation 1, whose few jobs the other simulator can
+    // take all of while this one is descheduled (seen on a loaded 2-core CI
+    // machine), so the policy, the trainer and one simulator are the floor.
     let mut pids: Vec<u64> = xs.iter().map(|e| e["pid"].as_u64().unwrap()).collect();
     pids.sort_unstable();
     pids.dedup();
-    assert_eq!(pids.len(), 4, "one pid per process");
+    let mut with_events: Vec<u64> = profiles
+        .iter()
+        .filter(|p| !p.events.is_empty())
+        .map(|p| u64::from(p.pid))
+        .collect();
+    with_events.sort_unstable();
+    let processes = with_events.len();
+    with_events.dedup();
+    assert_eq!(with_events.len(), processes, "two processes share a pid");
+    assert_eq!(pids, with_events, "the trace's pids are not the processes'");
+    for role in ["policy", "trainer", "sim"] {
+        assert!(
+            profiles
+                .iter()
+                .any(|p| p.role == role && !p.events.is_empty()),
+            "no {role} event in the trace window"
+        );
+    }
     for hop in [
         "sim_to_policy",
         "policy_compute",
