@@ -171,6 +171,9 @@ fn a_sweep_report_has_the_known_table_and_labelled_figures() {
     assert!((num(fgnn, "nmi_min") - 0.0).abs() < 1e-9);
     assert!((num(fgnn, "nmi_max") - 0.48).abs() < 1e-9, "{fgnn:?}");
     assert!((num(fgnn, "final_nmi_median") - 0.48).abs() < 1e-9);
+    // The seeds end (g = 24) at 0.96, 0.48 and 0.04.
+    assert!((num(fgnn, "seed_final_nmi_min") - 0.04).abs() < 1e-9);
+    assert!((num(fgnn, "seed_final_nmi_max") - 0.96).abs() < 1e-9);
     assert!((num(fgnn, "final_success") - 1.0 / 3.0).abs() < 1e-9);
     // The paper's values for FGNN at (4, 10) stand beside ours.
     assert_eq!(num(fgnn, "paper_nmi_min"), 0.10);
@@ -180,13 +183,17 @@ fn a_sweep_report_has_the_known_table_and_labelled_figures() {
     let ds = &rows[1];
     assert_eq!(get(ds, "model"), "\"DS\"");
     assert!((num(ds, "nmi_max") - 0.9).abs() < 1e-9);
+    assert!((num(ds, "seed_final_nmi_min") - 0.9).abs() < 1e-9);
     assert_eq!(num(ds, "solved"), 0.0);
     let md = std::fs::read_to_string(out.dir.join("table.md")).unwrap();
     assert!(
         md.contains("| fgnn-beta4 | FGNN | 4 | 10 | 1/3 | 19 |"),
         "{md}"
     );
-    assert!(md.contains("(0.00, 0.48) | (0.10, 1.00)"), "{md}");
+    assert!(
+        md.contains("(0.00, 0.48) | (0.04, 0.96) | (0.10, 1.00)"),
+        "{md}"
+    );
 
     for stem in [
         "nmi_vs_generation",

@@ -334,7 +334,7 @@ img {{ max-width: 100%; border: 1px solid #ddd; margin: 8px 0; }}
     );
     s += &html_table(header, cells);
     if study.is_clustering() {
-        s += "<p class=\"note\">solved: seeds whose mean success over 20 consecutive evaluations exceeded 95 %. NMI (min, max): the minimum and maximum over generations of the across-seed median NMI curve, as the paper's tab:clustering reads. Runs that stopped once solved hold their last values in the curves.</p>\n";
+        s += "<p class=\"note\">solved: seeds whose mean success over 20 consecutive evaluations exceeded 95 %. median NMI curve (min, max): the minimum and maximum over generations of the across-seed median NMI curve. final NMI over seeds (min, max): the lowest and highest seed's last evaluation. The paper's tab:clustering gives \"the maximum and minimum values achieved by the models\"; its minima of 1.00 and 0.84 cannot be the minima of a curve that starts from random labels, so the second reading fits it better (docs/reproduction.md, \"How the paper's table reads\"). Runs that stopped once solved hold their last values in the curves.</p>\n";
     } else {
         s += "<p class=\"note\">Returns are the top level's evaluation return of the CMA means. Final return: the mean over the last 10 generations' evaluations; best evaluation: the highest single evaluation (optimistic: it picks the luckiest of many noisy evaluations). paper max: the maximum returns the paper normalises its curves by. Curves are running means over 10 generations, as the paper's.</p>\n";
     }

@@ -1,6 +1,7 @@
-//! The paper-style tables: clustering as `tab:clustering` reads (the
-//! minimum and maximum of the across-seed median NMI curve) with success,
-//! and locomotion returns; the paper's values beside ours where known.
+//! The paper-style tables: clustering in both readings of `tab:clustering`
+//! (the minimum and maximum of the across-seed median NMI curve, and of the
+//! seeds' final NMI) with success, and locomotion returns; the paper's
+//! values beside ours where known.
 
 use fgrl_policy::ModelKind;
 
@@ -85,6 +86,12 @@ pub(crate) struct ClusteringRow {
     pub nmi_min: f64,
     /// Maximum of it.
     pub nmi_max: f64,
+    /// Minimum over seeds of the last evaluation's median NMI: the other
+    /// reading of the paper's table, (min, max) over its runs (see
+    /// `docs/reproduction.md`, "How the paper's table reads").
+    pub seed_final_nmi_min: f64,
+    /// Maximum over seeds of the same.
+    pub seed_final_nmi_max: f64,
     /// The paper's (min, max).
     pub paper: Option<(f64, f64)>,
     /// Most generations any seed ran.
@@ -221,6 +228,8 @@ pub(crate) fn clustering_row(group: &Group) -> Option<ClusteringRow> {
         final_success: group.runs.iter().map(RunData::final_success).sum::<f64>()
             / group.runs.len() as f64,
         final_nmi_median: median(&finals),
+        seed_final_nmi_min: finals.iter().copied().fold(f64::NAN, f64::min),
+        seed_final_nmi_max: finals.iter().copied().fold(f64::NAN, f64::max),
         nmi_min: if nmi.median.is_empty() {
             f64::NAN
         } else {
@@ -336,7 +345,8 @@ pub(crate) fn clustering_cells(rows: &[ClusteringRow]) -> (Vec<&'static str>, Ve
         "solved at (median gen)",
         "final success",
         "final NMI (median)",
-        "NMI (min, max)",
+        "median NMI curve (min, max)",
+        "final NMI over seeds (min, max)",
         "paper NMI (min, max)",
         "generations",
         "env steps",
@@ -355,6 +365,11 @@ pub(crate) fn clustering_cells(rows: &[ClusteringRow]) -> (Vec<&'static str>, Ve
                 format!("{:.0}%", 100.0 * r.final_success),
                 f2(r.final_nmi_median),
                 format!("({}, {})", f2(r.nmi_min), f2(r.nmi_max)),
+                format!(
+                    "({}, {})",
+                    f2(r.seed_final_nmi_min),
+                    f2(r.seed_final_nmi_max)
+                ),
                 r.paper
                     .map_or("–".into(), |(a, b)| format!("({}, {})", f2(a), f2(b))),
                 r.generations.to_string(),
@@ -431,12 +446,12 @@ fn csv_number(x: f64) -> String {
 /// The same table as CSV (machine-readable: plain numbers, no formatting).
 pub(crate) fn clustering_csv(rows: &[ClusteringRow]) -> String {
     let mut s = String::from(
-        "cell,model,beta,n_beta,seeds,solved,solved_at_median,final_success,final_nmi_median,nmi_min,nmi_max,paper_nmi_min,paper_nmi_max,generations,env_steps,machine_hours\n",
+        "cell,model,beta,n_beta,seeds,solved,solved_at_median,final_success,final_nmi_median,nmi_min,nmi_max,seed_final_nmi_min,seed_final_nmi_max,paper_nmi_min,paper_nmi_max,generations,env_steps,machine_hours\n",
     );
     let n = csv_number;
     for r in rows {
         s += &format!(
-            "{},\"{}\",{},{},{},{},{},{},{},{},{},{},{},{},{},{}\n",
+            "{},\"{}\",{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{}\n",
             r.group,
             r.model,
             r.beta,
@@ -448,6 +463,8 @@ pub(crate) fn clustering_csv(rows: &[ClusteringRow]) -> String {
             n(r.final_nmi_median),
             n(r.nmi_min),
             n(r.nmi_max),
+            n(r.seed_final_nmi_min),
+            n(r.seed_final_nmi_max),
             r.paper.map_or(String::new(), |p| n(p.0)),
             r.paper.map_or(String::new(), |p| n(p.1)),
             r.generations,
