@@ -53,6 +53,7 @@ declare -A dest=(
     [probe-b6-fds-budget]=results/clustering/probe-b6-fds-budget
     [probe-n40-budget]=results/clustering/probe-n40-budget
     [probe-b6-restarts]=results/clustering/probe-b6-restarts
+    [probe-b6-intrinsic-scale]=results/clustering/probe-b6-intrinsic-scale
     [probe-b4-restarts]=results/clustering/probe-b4-restarts
     [walker-comparison-budget]=results/mujoco/walker-comparison-budget
 )
