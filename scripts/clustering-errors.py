@@ -15,40 +15,30 @@ is the reward's optimum the communities, or do such nodes mislead it?
     scripts/clustering-errors.py RUN_DIR [EPISODES]   (FGRL=path/to/fgrl)
 """
 import collections
-import json
 import math
-import os
-import subprocess
 import sys
-import tempfile
+
+import clustering_trajectories
 
 
 def main():
     run = sys.argv[1]
     episodes = int(sys.argv[2]) if len(sys.argv) > 2 else 100
-    fgrl = os.environ.get("FGRL", "target/release/fgrl")
     wrong_count = collections.Counter()
     wrong_per_failure = collections.Counter()
     solved = 0
     header = None
-    with tempfile.TemporaryDirectory() as tmp:
-        for k in range(1, episodes + 1):
-            path = os.path.join(tmp, f"{k}.jsonl")
-            subprocess.run(
-                [fgrl, "eval", run, "--episodes", "1", "--seed", str(k), "--trajectory", path],
-                check=True, capture_output=True,
-            )
-            lines = [json.loads(line) for line in open(path)]
-            header, last = lines[0], lines[-1]
-            communities = header["levels"][1]["children"]
-            labels = [int(x) for x in last["qpos"]]
-            if last["terminated"]:
-                solved += 1
-                continue
-            majority = [collections.Counter(labels[n] for n in c).most_common(1)[0][0] for c in communities]
-            wrong = [n for c, members in enumerate(communities) for n in members if labels[n] != majority[c]]
-            wrong_per_failure[len(wrong)] += 1
-            wrong_count.update(wrong)
+    for lines in clustering_trajectories.episodes(run, episodes):
+        header, last = lines[0], lines[-1]
+        communities = header["levels"][1]["children"]
+        labels = [int(x) for x in last["qpos"]]
+        if last["terminated"]:
+            solved += 1
+            continue
+        majority = clustering_trajectories.majority_labels(labels, communities)
+        wrong = [n for c, members in enumerate(communities) for n in members if labels[n] != majority[c]]
+        wrong_per_failure[len(wrong)] += 1
+        wrong_count.update(wrong)
     communities = header["levels"][1]["children"]
     community = {n: c for c, members in enumerate(communities) for n in members}
     edges = [collections.Counter() for _ in community]

@@ -15,11 +15,9 @@ graph is the run's, only the initial labels differ) and prints:
     scripts/clustering-goals.py RUN_DIR [EPISODES]   (FGRL=path/to/fgrl)
 """
 import collections
-import json
-import os
-import subprocess
 import sys
-import tempfile
+
+import clustering_trajectories
 
 
 def argmax(v):
@@ -29,34 +27,26 @@ def argmax(v):
 def main():
     run = sys.argv[1]
     episodes = int(sys.argv[2]) if len(sys.argv) > 2 else 20
-    fgrl = os.environ.get("FGRL", "target/release/fgrl")
     labellings = collections.Counter()
     solved = followed = node_steps = named = communities_seen = permutations = 0
-    with tempfile.TemporaryDirectory() as tmp:
-        for k in range(1, episodes + 1):
-            path = os.path.join(tmp, f"{k}.jsonl")
-            subprocess.run(
-                [fgrl, "eval", run, "--episodes", "1", "--seed", str(k), "--trajectory", path],
-                check=True, capture_output=True,
-            )
-            lines = [json.loads(line) for line in open(path)]
-            communities = lines[0]["levels"][1]["children"]
-            steps = lines[1:]
-            # A step's goals chose its actions; the next record holds the labels after them.
-            for before, after in zip(steps, steps[1:]):
-                labels = after["qpos"]
-                followed += sum(argmax(g) == int(labels[n]) for n, g in enumerate(before["goals"][0]))
-                node_steps += len(labels)
-            last = steps[-1]
-            labels = [int(x) for x in last["qpos"]]
-            majority = [collections.Counter(labels[n] for n in c).most_common(1)[0][0] for c in communities]
-            asked = [argmax(g) for g in last["goals"][1]]
-            named += sum(a == m for a, m in zip(asked, majority))
-            communities_seen += len(communities)
-            permutations += len(set(asked)) == len(asked)
-            if last["terminated"]:
-                solved += 1
-                labellings[tuple(majority)] += 1
+    for lines in clustering_trajectories.episodes(run, episodes):
+        communities = lines[0]["levels"][1]["children"]
+        steps = lines[1:]
+        # A step's goals chose its actions; the next record holds the labels after them.
+        for before, after in zip(steps, steps[1:]):
+            labels = after["qpos"]
+            followed += sum(argmax(g) == int(labels[n]) for n, g in enumerate(before["goals"][0]))
+            node_steps += len(labels)
+        last = steps[-1]
+        labels = [int(x) for x in last["qpos"]]
+        majority = clustering_trajectories.majority_labels(labels, communities)
+        asked = [argmax(g) for g in last["goals"][1]]
+        named += sum(a == m for a, m in zip(asked, majority))
+        communities_seen += len(communities)
+        permutations += len(set(asked)) == len(asked)
+        if last["terminated"]:
+            solved += 1
+            labellings[tuple(majority)] += 1
     print(f"{run}: solved {solved} of {episodes} episodes, in {len(labellings)} distinct final labelling(s)")
     if node_steps:
         print(f"  worker goal names the next label: {followed / node_steps:.2f} of {node_steps} node-steps")
